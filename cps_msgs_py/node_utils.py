@@ -1,0 +1,101 @@
+"""What every node of the suite shares: parameters declared from one table with descriptors,
+a one-line-per-step logger, and the `main()` pattern (init -> spin -> clean shutdown).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+from types import SimpleNamespace
+from typing import Any
+
+import rclpy
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.executors import ExternalShutdownException
+
+
+@dataclass(frozen=True)
+class Param:
+    """A node parameter: name, default, description (with its unit), optional range."""
+
+    name: str
+    default: Any
+    description: str
+    range: tuple | None = None       # (min, max), inclusive
+    read_only: bool = False
+
+    def descriptor(self) -> ParameterDescriptor:
+        d = ParameterDescriptor(name=self.name, description=self.description,
+                                read_only=self.read_only)
+        if self.range is not None:
+            lo, hi = self.range
+            if isinstance(self.default, bool):
+                pass
+            elif isinstance(self.default, int):
+                d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=0)]
+            elif isinstance(self.default, float):
+                d.floating_point_range = [FloatingPointRange(from_value=float(lo),
+                                                             to_value=float(hi), step=0.0)]
+        return d
+
+
+def declare(node, params: list[Param]) -> SimpleNamespace:
+    """Declare every parameter with its descriptor; returns their current values."""
+    for p in params:
+        node.declare_parameter(p.name, p.default, p.descriptor())
+    node.add_on_set_parameters_callback(lambda ps: _validate(params, ps))
+    return values(node, params)
+
+
+def values(node, params: list[Param]) -> SimpleNamespace:
+    out = {}
+    for p in params:
+        v = node.get_parameter(p.name).value
+        out[p.name.replace('.', '_')] = list(v) if isinstance(v, (list, tuple)) or \
+            type(v).__name__ == 'array' else v
+    return SimpleNamespace(**out)
+
+
+def _validate(params: list[Param], changed) -> SetParametersResult:
+    table = {p.name: p for p in params}
+    for c in changed:
+        p = table.get(c.name)
+        if p is None:
+            continue
+        v = c.value
+        if isinstance(v, float) and not math.isfinite(v):
+            return SetParametersResult(successful=False,
+                                       reason=f'parameter {c.name} = {v} must be finite')
+        if p.range is not None and isinstance(v, (int, float)) and not isinstance(v, bool):
+            lo, hi = p.range
+            if not lo <= v <= hi:
+                return SetParametersResult(
+                    successful=False, reason=f'parameter {c.name} = {v} outside [{lo}, {hi}]')
+    return SetParametersResult(successful=True)
+
+
+def run(node_factory, args=None, executor_factory=None):
+    """The main() of every node: init, spin, shut down cleanly on SIGINT/SIGTERM."""
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_factory()
+        if executor_factory is None:
+            rclpy.spin(node)
+        else:
+            ex = executor_factory()
+            ex.add_node(node)
+            ex.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, 'close', None)
+            if close is not None:
+                try:
+                    close()
+                except Exception as e:  # a failing close must not hide the shutdown
+                    node.get_logger().error(f'close failed: {e!r}')
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
