@@ -212,7 +212,10 @@ def to_msg(grid: GridMap, stamp=None):
     if stamp is not None:
         msg.header.stamp = stamp
     else:
-        msg.header.stamp.sec = int(grid.stamp_ns // 1_000_000_000)
+        sec = int(grid.stamp_ns // 1_000_000_000)
+        if not -2 ** 31 <= sec < 2 ** 31:
+            raise GridError('stamp_ns', grid.stamp_ns, 'seconds must fit builtin_interfaces/Time')
+        msg.header.stamp.sec = sec
         msg.header.stamp.nanosec = int(grid.stamp_ns % 1_000_000_000)
     msg.info.map_load_time = msg.header.stamp
     msg.info.resolution = float(grid.resolution)

@@ -1,10 +1,20 @@
 """Map analysis shared by every planning stage: masks, clearance, traversability, reachability.
 
 Pure numpy/scipy; no rclpy. All distances in metres, cells indexed [row j, column i].
+
+Cost model: `analyze(grid, crop=True)` works on the bounding box of the known cells plus a
+two-cell margin (outside that box every cell is unknown, so nothing is lost), so its cost
+follows the known area rather than the grid's. Traversability is computed without a distance
+transform (a disc dilation written as a union of a few separable rectangle maxima, exactly
+equal to `clearance >= robot radius`); the full clearance layer (Euclidean distance
+transform) is computed on first use only, and `clearance_at` gives exact clearances of a
+few cells from small windows.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
+import math
 
 import numpy as np
 from scipy import ndimage
@@ -12,6 +22,8 @@ from scipy import ndimage
 from cps_msgs_py.grid import GridMap
 
 _EIGHT = np.ones((3, 3), dtype=bool)
+_FOUR = ndimage.generate_binary_structure(2, 1)
+CROP_MARGIN_CELLS = 2
 
 
 @dataclass(frozen=True)
@@ -22,26 +34,155 @@ class MapParams:
     unknown_is_obstacle: bool = True  # for clearance and traversability
 
 
-@dataclass
+@dataclass(frozen=True)
+class CropBox:
+    """Window [j0, j1) x [i0, i1) (rows, columns) of a source grid of shape `source_shape`."""
+
+    i0: int
+    j0: int
+    i1: int
+    j1: int
+    source_shape: tuple[int, int]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.j1 - self.j0, self.i1 - self.i0)
+
+    @property
+    def slices(self) -> tuple[slice, slice]:
+        return slice(self.j0, self.j1), slice(self.i0, self.i1)
+
+    @property
+    def is_full(self) -> bool:
+        return (self.i0, self.j0) == (0, 0) and self.shape == tuple(self.source_shape)
+
+
+def known_box(grid: GridMap, margin_cells: int = CROP_MARGIN_CELLS) -> CropBox:
+    """Bounding box of the known (>= 0) cells of `grid`, grown by `margin_cells` and clipped
+    to the grid. An all-unknown grid gives an empty box at (0, 0)."""
+    known = grid.data >= 0
+    rows = np.flatnonzero(known.any(axis=1))
+    if rows.size == 0:
+        return CropBox(0, 0, 0, 0, grid.shape)
+    cols = np.flatnonzero(known[rows[0]:rows[-1] + 1].any(axis=0))
+    h, w = grid.shape
+    return CropBox(i0=max(0, int(cols[0]) - margin_cells), j0=max(0, int(rows[0]) - margin_cells),
+                   i1=min(w, int(cols[-1]) + 1 + margin_cells),
+                   j1=min(h, int(rows[-1]) + 1 + margin_cells), source_shape=grid.shape)
+
+
+def crop_grid(grid: GridMap, box: CropBox) -> GridMap:
+    """The sub-grid of `grid` inside `box`, with its origin moved so world coordinates of
+    every cell are unchanged (rotation about the original origin included)."""
+    if box.is_full:
+        return grid
+    c, s = math.cos(grid.origin_yaw), math.sin(grid.origin_yaw)
+    du, dv = box.i0 * grid.resolution, box.j0 * grid.resolution
+    sub = grid.data[box.slices]
+    out = GridMap(data=sub, resolution=grid.resolution,
+                  origin_x=grid.origin_x + c * du - s * dv,
+                  origin_y=grid.origin_y + s * du + c * dv, origin_yaw=grid.origin_yaw,
+                  frame_id=grid.frame_id, stamp_ns=grid.stamp_ns)
+    out.meta.update(grid.meta)
+    return out
+
+
+def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
+    """Cells whose squared centre distance (cells^2) to some True cell of `mask` is below
+    the integer `d2_limit` (`d2_limit` <= 1: `mask` itself). Written as a union of
+    axis-aligned rectangle maxima, each separable, so the cost is a few passes over the
+    array whatever the radius."""
+    mask = np.asarray(mask, dtype=bool)
+    if d2_limit <= 1 or not mask.any():
+        return mask.copy()
+    r = int(math.isqrt(int(d2_limit) - 1))
+    a = np.arange(r + 1)
+    inside = (a[:, None] ** 2 + a[None, :] ** 2) < d2_limit   # [a, b]
+    # half height b(a) of the disc column at horizontal offset a (inside[a, 0] is True)
+    b = r - np.argmax(inside[:, ::-1], axis=1)
+    out = np.zeros(mask.shape, dtype=bool)
+    u8 = mask.view(np.uint8)
+    for bb in np.unique(b):
+        aa = int(a[b == bb].max())  # widest column offset with that half height
+        out |= ndimage.maximum_filter(u8, size=(2 * int(bb) + 1, 2 * aa + 1),
+                                      mode='constant', cval=0).view(bool)
+    return out
+
+
+@dataclass(eq=False)
 class MapAnalysis:
-    """Derived layers of one grid. Arrays are (height, width)."""
+    """Derived layers of one grid. Arrays are (height, width) of `grid`, which is the input
+    grid or, with `analyze(..., crop=True)`, its crop `box` (use `grid` for every world <->
+    cell conversion; `to_source_ij` / `from_source_ij` map indices to the input grid)."""
 
     grid: GridMap
     params: MapParams
     free: np.ndarray           # known free
     occupied: np.ndarray       # known occupied
     unknown: np.ndarray        # never observed
-    clearance_m: np.ndarray    # distance from each cell centre to the nearest obstacle cell
     traversable: np.ndarray    # known free and clearance >= robot radius
+    box: CropBox | None = None
+    _labels: tuple | None = field(default=None, repr=False)
 
     @property
     def resolution(self) -> float:
         return self.grid.resolution
 
+    @cached_property
+    def obstacle(self) -> np.ndarray:
+        """Cells a robot may not stand on for clearance purposes (occupied, + unknown)."""
+        if self.params.unknown_is_obstacle:
+            return self.occupied | self.unknown
+        return self.occupied
+
+    @cached_property
+    def clearance_m(self) -> np.ndarray:
+        """Distance (m) from each cell centre to the nearest obstacle cell's edge (centre
+        distance minus half a cell); 0 on obstacles, inf if there is no obstacle. Computed
+        on first use (Euclidean distance transform)."""
+        obstacle = self.obstacle
+        res = self.grid.resolution
+        if obstacle.any():
+            dist = ndimage.distance_transform_edt(~obstacle) * res
+            clearance = np.maximum(dist - 0.5 * res, 0.0)
+        else:
+            clearance = np.full(obstacle.shape, np.inf)
+        clearance[obstacle] = 0.0
+        return clearance
+
+    def clearance_at(self, i, j, window_m: float = 3.0) -> np.ndarray:
+        """Exact clearance (m, as `clearance_m`) of cells (i, j) (arrays), from windows of
+        half-size `window_m` around each; falls back to the full layer for cells with no
+        obstacle within `window_m`."""
+        i = np.atleast_1d(np.asarray(i, dtype=np.int64))
+        j = np.atleast_1d(np.asarray(j, dtype=np.int64))
+        res = self.grid.resolution
+        h, w = self.obstacle.shape
+        r = max(1, int(math.ceil(window_m / res)))
+        off = np.arange(-r, r + 1)
+        dj, di = (o.ravel() for o in np.meshgrid(off, off, indexing='ij'))
+        d = np.hypot(di, dj)
+        jj = j[:, None] + dj[None, :]
+        ii = i[:, None] + di[None, :]
+        ok = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
+        win = self.obstacle[np.clip(jj, 0, h - 1), np.clip(ii, 0, w - 1)] & ok
+        dmin = np.where(win, d[None, :], np.inf).min(axis=1)
+        out = np.maximum(dmin * res - 0.5 * res, 0.0)
+        far = ~(dmin <= r)
+        if far.any():
+            out[far] = self.clearance_m[j[far], i[far]]
+        return out
+
     def potential(self) -> np.ndarray:
         """P of the paper: inverse obstacle distance (1/m); inf on obstacles."""
         with np.errstate(divide='ignore'):
             return 1.0 / self.clearance_m
+
+    def labels(self):
+        """(labels, n) of the 8-connected components of `traversable` (cached)."""
+        if self._labels is None:
+            self._labels = ndimage.label(self.traversable, structure=_EIGHT)
+        return self._labels
 
     def reachable_from(self, i: int, j: int) -> np.ndarray:
         """Traversable cells 8-connected to cell (i, j); empty if (i, j) is not traversable.
@@ -51,12 +192,10 @@ class MapAnalysis:
         robot radius, so a robot parked close to a wall is not declared stuck.
         """
         start = self.nearest_traversable(i, j)
-        out = np.zeros_like(self.traversable)
         if start is None:
-            return out
-        labels, _ = ndimage.label(self.traversable, structure=_EIGHT)
-        lab = labels[start[1], start[0]]
-        return labels == lab
+            return np.zeros_like(self.traversable)
+        labels, _ = self.labels()
+        return labels == labels[start[1], start[0]]
 
     def nearest_traversable(self, i: int, j: int, max_m: float | None = None):
         """(i, j) of the traversable cell nearest to (i, j) within `max_m` (default robot
@@ -80,23 +219,49 @@ class MapAnalysis:
             return None
         return int(ii[k] + i0), int(jj[k] + j0)
 
+    # -- crop bookkeeping -------------------------------------------------------------------
+    def to_source_ij(self, i, j):
+        """Indices in this analysis' grid -> indices in the grid given to `analyze`."""
+        b = self.box
+        return (np.asarray(i) + (b.i0 if b else 0), np.asarray(j) + (b.j0 if b else 0))
 
-def analyze(grid: GridMap, params: MapParams | None = None) -> MapAnalysis:
-    """Masks, clearance (Euclidean distance transform) and traversability of `grid`."""
+    def from_source_ij(self, i, j):
+        """Indices in the grid given to `analyze` -> indices in this analysis' grid."""
+        b = self.box
+        return (np.asarray(i) - (b.i0 if b else 0), np.asarray(j) - (b.j0 if b else 0))
+
+
+def traversable_mask(free: np.ndarray, obstacle: np.ndarray, resolution: float,
+                     robot_radius_m: float) -> np.ndarray:
+    """Free cells whose clearance (centre distance to the nearest obstacle cell centre minus
+    half a cell) is >= `robot_radius_m`: exactly the distance-transform definition of
+    `MapAnalysis.clearance_m`, without a distance transform."""
+    # an obstacle at squared offset d2 (cells^2) blocks when sqrt(d2)*res - res/2 < radius;
+    # evaluate that same float expression to find the first d2 that does not block
+    rho = robot_radius_m / resolution + 0.5
+    d2 = np.arange(int(math.ceil(rho + 2)) ** 2 + 1)
+    blocks = np.sqrt(d2) * resolution - 0.5 * resolution < robot_radius_m
+    d2_limit = int(np.argmin(blocks))
+    return free & ~disc_dilation(obstacle, d2_limit)
+
+
+def analyze(grid: GridMap, params: MapParams | None = None, crop: bool = False) -> MapAnalysis:
+    """Masks and traversability of `grid` (clearance on first use).
+
+    With `crop`, the analysis covers only the known cells' bounding box plus a margin
+    (`MapAnalysis.grid` is that sub-grid, `MapAnalysis.box` the window): same values there
+    as without crop, at a cost that follows the known area.
+    """
     params = params or MapParams()
-    d = grid.data
+    box = known_box(grid) if crop else None
+    g = crop_grid(grid, box) if box is not None else grid
+    d = g.data
     unknown = d < 0
     occupied = d >= params.occupied_thresh
     free = (d >= 0) & (d <= params.free_thresh)
     obstacle = occupied | unknown if params.unknown_is_obstacle else occupied
-    # distance from each non-obstacle cell centre to the nearest obstacle cell centre, minus
-    # half a cell so it measures to the obstacle cell's edge
-    if obstacle.any():
-        dist = ndimage.distance_transform_edt(~obstacle) * grid.resolution
-        clearance = np.maximum(dist - 0.5 * grid.resolution, 0.0)
-    else:
-        clearance = np.full(d.shape, np.inf)
-    clearance[obstacle] = 0.0
-    traversable = free & (clearance >= params.robot_radius_m)
-    return MapAnalysis(grid=grid, params=params, free=free, occupied=occupied,
-                       unknown=unknown, clearance_m=clearance, traversable=traversable)
+    traversable = traversable_mask(free, obstacle, g.resolution, params.robot_radius_m)
+    out = MapAnalysis(grid=g, params=params, free=free, occupied=occupied, unknown=unknown,
+                      traversable=traversable, box=box)
+    out.__dict__['obstacle'] = obstacle  # seed the cached property
+    return out

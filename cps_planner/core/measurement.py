@@ -52,3 +52,23 @@ def polar_to_cartesian(rae):
     r, a, e = m[:, 0], m[:, 1], m[:, 2]
     ce = np.cos(e)
     return np.stack([r * ce * np.cos(a), r * ce * np.sin(a), r * np.sin(e)], axis=1)
+
+
+def measurement_dtype() -> np.dtype:
+    """Structured dtype of one measurement epoch (`cps_msgs_py.topics.MEASUREMENT_FIELDS`)."""
+    from cps_msgs_py.topics import MEASUREMENT_FIELDS
+    return np.dtype([(name, kind) for name, kind in MEASUREMENT_FIELDS])
+
+
+def make_epoch(targets, rae, variances) -> np.ndarray:
+    """Structured epoch array from child indices (M,), (M, 3) range [m] / azimuth [rad] /
+    elevation [rad] and (M, 3) variances [m², rad², rad²]. No validation here: the consumer
+    (the localizer) validates."""
+    t = np.atleast_1d(np.asarray(targets))
+    m = np.atleast_2d(np.asarray(rae, dtype=float))
+    v = np.atleast_2d(np.asarray(variances, dtype=float))
+    out = np.zeros(t.shape[0], dtype=measurement_dtype())
+    out['target'] = t
+    out['range'], out['azimuth'], out['elevation'] = m[:, 0], m[:, 1], m[:, 2]
+    out['var_range'], out['var_azimuth'], out['var_elevation'] = v[:, 0], v[:, 1], v[:, 2]
+    return out
