@@ -1,0 +1,252 @@
+"""Planning error model: predicted CPS covariance along a planned sequence of steps.
+
+One CPS step: the children stand at planned positions and are measured from the current
+parent station, then the parent moves to the next station and resects itself from them. The
+model evaluates the localizer's own linearisation (`cps_planner.core.localizer`:
+`locate_step`, `resection_terms`, `resection_update`) at the planned geometry, with the
+noise variances of a `TotalStationSpec` at the planned distances and no noise samples: the
+predicted covariance is exactly what the localizer would report for noise-free measurements of
+that geometry.
+
+Every step re-measures all its children, so the joint covariance after a step depends only on
+the parent's covariance before it; `predict` chains steps through the parent block.
+`predict_batch` scores many alternatives (A leading axis) at once for a planner (a few hundred
+in a few milliseconds). No rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cps_planner.core.localizer import (check_spread, CpsModel, LocalizationError, locate_step,
+                                        resection_terms, resection_update)
+from cps_planner.core.measurement import TotalStationSpec
+
+
+class ErrorModelError(ValueError):
+    """Invalid planned geometry or covariance."""
+
+
+@dataclass(frozen=True)
+class CpsStep:
+    """One planned CPS step: `children` (K, 2 or 3) child base positions [m] (z = 0 ground
+    when only x, y are given), then the parent drives to `next_parent` (2 or 3,) [m]."""
+
+    children: np.ndarray
+    next_parent: np.ndarray
+
+
+@dataclass(frozen=True)
+class StepPrediction:
+    """Predicted uncertainty after one step. `cov` is the joint covariance over
+    [parent (x, y, [z,] yaw), the step's children (x, y, [z])]; `parent_cov` (4, 4) over
+    (x, y, z, yaw) (2D: z row/col zero). Along/lateral are w.r.t. the step's direction."""
+
+    cov: np.ndarray
+    parent_cov: np.ndarray
+    sigma_x_m: float
+    sigma_y_m: float
+    sigma_z_m: float
+    sigma_yaw_rad: float
+    sigma_along_m: float
+    sigma_lat_m: float
+    drms_m: float
+
+
+@dataclass(frozen=True)
+class BatchPrediction:
+    """Predicted parent uncertainty of A alternatives after their last step.
+    parent_cov (A, n_parent, n_parent) in the model's layout; `valid` False where the
+    geometry is degenerate (then the sigmas are inf)."""
+
+    parent_cov: np.ndarray
+    drms_m: np.ndarray
+    sigma_yaw_rad: np.ndarray
+    valid: np.ndarray
+
+    def cost(self, lookahead_m: float = 0.0) -> np.ndarray:
+        """sqrt(DRMS² + (lookahead · sigma_yaw)²) [m]: the horizontal error after driving
+        `lookahead_m` further on the current heading error (inf where invalid)."""
+        return np.sqrt(self.drms_m ** 2 + (lookahead_m * self.sigma_yaw_rad) ** 2)
+
+
+class ErrorModel:
+    """Covariance prediction for planned CPS steps.
+
+    spec: noise model; mode '2d' or '3d' (as `CpsModel`); heights as the localizer's.
+    min_spread_rad: alternatives whose children are collinear with the resecting station
+    are flagged invalid (predict raises, predict_batch marks them).
+    """
+
+    def __init__(self, spec: TotalStationSpec | None = None, mode: str = '3d',
+                 total_station_height_m: float = 1.2, marker_height_m: float = 0.6,
+                 min_spread_rad: float = np.radians(1.0)):
+        self.spec = TotalStationSpec() if spec is None else spec
+        self.mode = mode
+        self.total_station_height_m = float(total_station_height_m)
+        self.marker_height_m = float(marker_height_m)
+        self.min_spread_rad = float(min_spread_rad)
+        CpsModel(1, mode, total_station_height_m, marker_height_m)  # validates mode / heights
+
+    def _model(self, k: int) -> CpsModel:
+        return CpsModel(k, self.mode, self.total_station_height_m, self.marker_height_m)
+
+    def _variances(self, model: CpsModel, meas):
+        vr, va, ve = self.spec.variances(meas[..., 0])
+        if model.is3d:
+            return np.stack([vr, va, ve], -1)
+        return np.stack([vr, va], -1)
+
+    @staticmethod
+    def _xyz(a, name, lead):
+        a = np.asarray(a, dtype=float)
+        if a.shape[-1] not in (2, 3) or a.ndim != lead + 1 or not np.all(np.isfinite(a)):
+            raise ErrorModelError(
+                f'{name}: shape {a.shape}, expected finite (..., 2 or 3) with {lead + 1} dims')
+        if a.shape[-1] == 2:
+            a = np.concatenate([a, np.zeros(a.shape[:-1] + (1,))], -1)
+        return a
+
+    def _parent_state(self, model, pose, cov, n_alt):
+        pose = np.asarray(pose, dtype=float)
+        if pose.shape[-1] != 4 or not np.all(np.isfinite(pose)):
+            raise ErrorModelError(f'parent_pose: shape {pose.shape}, expected finite (..., 4)')
+        pose = np.broadcast_to(pose, (n_alt, 4))
+        c = np.asarray(cov, dtype=float)
+        if c.shape[-2:] == (4, 4) and not model.is3d:
+            c = c[..., model.parent_dims[:, None], model.parent_dims[None, :]]
+        npar = model.n_parent
+        if c.shape[-2:] != (npar, npar) or not np.all(np.isfinite(c)):
+            raise ErrorModelError(
+                f'parent_cov: shape {c.shape}, expected finite (..., 4, 4) or '
+                f'(..., {npar}, {npar})')
+        return pose[:, model.parent_dims], np.broadcast_to(c, (n_alt, npar, npar))
+
+    def _step(self, model, parent, parent_cov, children, nxt):
+        """One batched step. parent (A, n_parent), parent_cov (A, np, np), children (A, K, 3),
+        nxt (A, 3) -> (cov after the resection, valid (A,), measurements from nxt)."""
+        n_alt, k = children.shape[:2]
+        state = np.full((n_alt, model.n_state), np.nan)
+        state[:, :model.n_parent] = parent
+        cov = np.zeros((n_alt, model.n_state, model.n_state))
+        cov[:, :model.n_parent, :model.n_parent] = parent_cov
+        ch = children[..., model.child_dims]
+        targets = np.arange(k)
+        nxt_p = _pose_from(model, nxt, parent)
+        valid = np.ones(n_alt, dtype=bool)
+        for station in (parent, nxt_p):
+            d = np.hypot(ch[..., 0] - station[:, None, 0], ch[..., 1] - station[:, None, 1])
+            valid &= np.all(d > 1e-3, axis=1)
+        with np.errstate(all='ignore'):
+            meas0, _, _ = model.observe(parent[:, None, :], ch)
+            state, cov = locate_step(model, state, cov, targets, meas0,
+                                     self._variances(model, meas0))
+            meas1, _, _ = model.observe(nxt_p[:, None, :], ch)
+            var1 = self._variances(model, meas1)
+            valid &= self._spread_ok(meas1)
+            terms = resection_terms(model, state, cov, targets, nxt_p, meas1, var1)
+            _, cov, _ = resection_update(model, state, cov, terms, nxt_p, var1)
+        valid &= np.all(np.isfinite(cov), axis=(1, 2))
+        return cov, valid, meas1
+
+    def _spread_ok(self, meas):
+        """(A,) True where the directions from the resecting station to the children are not
+        all on one line through it (`check_spread` of the localizer, per alternative)."""
+        az = meas[..., 1]
+        sin_dev = np.nan_to_num(np.abs(np.sin(az - az[..., :1])))
+        return np.arcsin(np.clip(sin_dev.max(axis=-1), 0.0, 1.0)) >= self.min_spread_rad
+
+    def predict(self, initial_parent_pose, initial_cov, steps) -> list[StepPrediction]:
+        """Predicted covariance after each step.
+
+        initial_parent_pose (x, y, z, yaw) [m, rad]; initial_cov (4, 4) or the mode's
+        (n_parent, n_parent); steps: CpsStep or (children, next_parent) pairs. Raises
+        LocalizationError naming the step on degenerate geometry.
+        """
+        pose = np.asarray(initial_parent_pose, dtype=float)
+        parent, pcov = self._parent_state(self._model(1), pose, initial_cov, 1)
+        out = []
+        prev_xy = pose[:2]
+        for i, st in enumerate(steps):
+            children, nxt = (st.children, st.next_parent) if isinstance(st, CpsStep) else st
+            ch = self._xyz(children, f'steps[{i}].children', 1)[None]
+            nx = self._xyz(nxt, f'steps[{i}].next_parent', 0)[None]
+            if ch.shape[1] < 2:
+                raise ErrorModelError(f'steps[{i}].children: {ch.shape[1]} child(ren), need >= 2')
+            model = self._model(ch.shape[1])
+            jcov, valid, meas1 = self._step(model, parent, pcov, ch, nx)
+            if not valid[0]:
+                try:
+                    check_spread(model, meas1, self.min_spread_rad)
+                except LocalizationError as exc:
+                    raise LocalizationError(f'steps[{i}]: {exc}') from None
+                raise LocalizationError(
+                    f'steps[{i}]: degenerate geometry (a child stands on a station)')
+            pcov = jcov[:, :model.n_parent, :model.n_parent]
+            parent = _pose_from(model, nx, parent)
+            out.append(self._summary(model, jcov[0], prev_xy, nx[0]))
+            prev_xy = nx[0, :2]
+        return out
+
+    def _summary(self, model, jcov, prev_xy, nxt):
+        """StepPrediction from the joint covariance; along/lateral w.r.t. prev_xy -> nxt."""
+        npar = model.n_parent
+        pc = jcov[:npar, :npar]
+        c4 = np.zeros((4, 4))
+        pd = model.parent_dims
+        c4[np.ix_(pd, pd)] = pc
+        direction = np.asarray(nxt[:2]) - np.asarray(prev_xy)
+        nrm = np.hypot(*direction)
+        u = direction / nrm if nrm > 0 else np.array([1.0, 0.0])
+        along = float(u @ c4[:2, :2] @ u)
+        lat_u = np.array([-u[1], u[0]])
+        lat = float(lat_u @ c4[:2, :2] @ lat_u)
+        jc = jcov.copy()
+        jc.setflags(write=False)
+        c4.setflags(write=False)
+        sd = np.sqrt(np.maximum(np.diag(c4), 0.0))
+        return StepPrediction(jc, c4, float(sd[0]), float(sd[1]), float(sd[2]), float(sd[3]),
+                              float(np.sqrt(max(along, 0.0))), float(np.sqrt(max(lat, 0.0))),
+                              float(np.hypot(sd[0], sd[1])))
+
+    def predict_batch(self, parent_pose, parent_cov, children, next_parent) -> BatchPrediction:
+        """Score A alternatives at once.
+
+        parent_pose (4,) or (A, 4) (x, y, z, yaw); parent_cov (4, 4) / (n_parent, n_parent),
+        or with a leading A; children (A, K, d) for one step or (A, S, K, d) for S steps
+        (d = 2 or 3, z = 0 when 2); next_parent (A, d) or (A, S, d). Returns the parent's
+        predicted covariance after the last step of each alternative.
+        """
+        ch = np.asarray(children, dtype=float)
+        nx = np.asarray(next_parent, dtype=float)
+        if ch.ndim == 3:
+            ch, nx = ch[:, None], nx[:, None]
+        ch = self._xyz(ch, 'children', 3)
+        nx = self._xyz(nx, 'next_parent', 2)
+        n_alt, n_steps, k = ch.shape[:3]
+        if nx.shape[:2] != (n_alt, n_steps):
+            raise ErrorModelError(
+                f'next_parent: shape {nx.shape[:2]}, expected ({n_alt}, {n_steps}, ...)')
+        if k < 2:
+            raise ErrorModelError(f'children: {k} per step, need >= 2')
+        model = self._model(k)
+        parent, pcov = self._parent_state(model, parent_pose, parent_cov, n_alt)
+        valid = np.ones(n_alt, dtype=bool)
+        for s in range(n_steps):
+            jcov, ok, _ = self._step(model, parent, pcov, ch[:, s], nx[:, s])
+            valid &= ok
+            pcov = jcov[:, :model.n_parent, :model.n_parent]
+            parent = _pose_from(model, nx[:, s], parent)
+        yi = model.yaw_index
+        drms = np.sqrt(np.maximum(pcov[:, 0, 0] + pcov[:, 1, 1], 0.0))
+        syaw = np.sqrt(np.maximum(pcov[:, yi, yi], 0.0))
+        drms = np.where(valid, drms, np.inf)
+        syaw = np.where(valid, syaw, np.inf)
+        return BatchPrediction(pcov, drms, syaw, valid)
+
+
+def _pose_from(model: CpsModel, nxt3, parent):
+    """Next parent in the model's layout from (A, 3) positions, yaw kept from `parent`."""
+    pose4 = np.concatenate([np.broadcast_to(nxt3, parent.shape[:1] + (3,)), parent[:, -1:]], -1)
+    return pose4[:, model.parent_dims]
