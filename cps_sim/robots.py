@@ -327,12 +327,16 @@ class Team:
               spacing_m: float = 2.0, radius_m: float = 0.3, speed_mps: float = 1.0,
               yaw_rate_radps: float = 1.0, marker_height_m: float = 0.6,
               flying: bool = False, flight_height_m: float = 3.0,
-              robot_collisions: bool = True) -> 'Team':
+              robot_collisions: bool = True, child_names=None) -> 'Team':
         """Parent at `start_xy`; children on a ring of `spacing_m` around it (left, right,
         behind, ...) at the first free spots clear of each other. Raises SimParamError when the
         start or the ring has no room."""
         if int(n_children) != n_children or n_children < 2:
             raise SimParamError('n_children', n_children, 'must be an integer >= 2')
+        if child_names is None:
+            child_names = [f'{child_prefix}{k + 1}' for k in range(int(n_children))]
+        if len(child_names) != n_children:
+            raise SimParamError('child_names', child_names, f'need {n_children} names')
         sx, sy = check_finite('start_xy[0]', start_xy[0]), check_finite('start_xy[1]',
                                                                           start_xy[1])
         kw = dict(radius_m=radius_m, speed_mps=speed_mps, yaw_rate_radps=yaw_rate_radps,
@@ -352,12 +356,12 @@ class Team:
             for p, good in zip(ring, ok):
                 if good and all(np.hypot(*(p - q)) >= 2 * radius_m + 0.1 for q in placed):
                     placed.append(p)
-                    robots.append(Robot(f'{child_prefix}{k + 1}', p[0], p[1], start_yaw,
+                    robots.append(Robot(child_names[k], p[0], p[1], start_yaw,
                                         flying=flying, flight_height_m=flight_height_m, **kw))
                     break
             else:
                 raise SimParamError('spacing_m', spacing_m,
-                                    f'no free spot for {child_prefix}{k + 1} on the ring')
+                                    f'no free spot for {child_names[k]} on the ring')
         return cls(grid, robots, robot_collisions=robot_collisions)
 
     # -- access ----------------------------------------------------------------------------
