@@ -5,13 +5,17 @@ reliability/durability mismatch (which never connects and says nothing) cannot h
 |-------------|-------------|-----------------|--------------|-----|
 | MAP         | reliable    | transient_local | keep_last 1  | OccupancyGrid, model cloud (late joiners get it) |
 | PLAN        | reliable    | transient_local | keep_last 1  | parent/child targets, subgoals, robot paths |
-| SCAN        | reliable    | volatile        | keep_last 10 | laser scans: a stop-and-scan campaign may lose none |
-| MEASUREMENT | reliable    | volatile        | keep_last 50 | total-station measurements |
+| SCAN        | reliable    | transient_local | keep_last 10 | laser scans: a stop-and-scan campaign may lose none |
+| MEASUREMENT | reliable    | transient_local | keep_last 50 | total-station measurement epochs |
 | POSE        | reliable    | transient_local | keep_last 1  | localised poses (a restarted node recovers them) |
 | MARKERS     | reliable    | transient_local | keep_last 1  | MarkerArray for RViz / Foxglove |
 | COMMAND     | reliable    | volatile        | keep_last 10 | driver goals, campaign state events |
 | STATUS      | reliable    | transient_local | keep_last 1  | driver status, timings, campaign state |
 | CLOCK       | best effort | volatile        | keep_last 1  | /clock (as rosgraph's own clock QoS) |
+
+SCAN and MEASUREMENT are transient_local as well: a subscriber that matched late (discovery takes
+0.4-0.7 s) or restarted still receives the recent epochs and scans. Consumers therefore drop
+what they have already processed (by header stamp), so a replay is harmless.
 """
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 
@@ -27,8 +31,8 @@ def _profile(depth: int, reliable: bool = True, latched: bool = False) -> QoSPro
 
 MAP = _profile(1, latched=True)
 PLAN = _profile(1, latched=True)
-SCAN = _profile(10)
-MEASUREMENT = _profile(50)
+SCAN = _profile(10, latched=True)
+MEASUREMENT = _profile(50, latched=True)
 POSE = _profile(1, latched=True)
 MARKERS = _profile(1, latched=True)
 COMMAND = _profile(10)
