@@ -135,6 +135,9 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
        'planner_node (child planner)', 'AND region cells of the first step'),
     _T('/planner/visibility_graph', 'visualization_msgs/msg/MarkerArray', 'MARKERS',
        'map (map_frame)', 'planner_node (child planner)', 'visibility graph and shortest path'),
+    _T('/planner/status', 'diagnostic_msgs/msg/DiagnosticStatus', 'STATUS', '-', 'planner_node',
+       'plan state: planned|done|unreachable|waiting|error, plan_stamp_ns, map_stamp_ns, steps, '
+       'subgoal_retrieval, target, gain'),
     _T('/planner/timings', 'diagnostic_msgs/msg/DiagnosticArray', 'STATUS', '-', 'planner_node',
        'per-stage planning time in ms'),
     # campaign
@@ -149,6 +152,8 @@ SERVICES: dict[str, Service] = {s.name: s for s in (
             'total_station_node', 'measure every child from a new station (resection)'),
     Service('/{parent}/laser/trigger', 'std_srvs/srv/Trigger', 'laser_scanner_node',
             'take one scan now; published on /{parent}/laser/points'),
+    Service('/mapper/save', 'std_srvs/srv/Trigger', 'mapper_node',
+            'write the merged model (model.ply) and the current grid to the output folder'),
     Service('/planner/replan', 'std_srvs/srv/Trigger', 'planner_node',
             'plan again now from the latest map and poses'),
     Service('/planner/get_plan', 'nav_msgs/srv/GetPlan', 'planner_node',

@@ -1,0 +1,66 @@
+"""The CPS procedure as data: a plan (parent stations with the children's positions for each)
+becomes the ordered list of actions the coordinator carries out. Pure; no rclpy.
+
+For each step k (station S_k, children positions C_k):
+  1. the children whose position changes drive there (the parent stands),
+  2. the parent's total station measures them from its current, known station (locates them),
+  3. the parent drives to S_k (the children stand),
+  4. it measures them again from S_k (resection: locates the parent).
+After the last step (the target T) the parent scans. A step where no child moves skips 1-2;
+the children are then already known from the previous resection.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PlanStep:
+    """One CPS step: the parent's next station and every child's position for it (map, m)."""
+
+    station_xy: tuple[float, float]
+    children_xy: dict            # child name -> (x, y)
+    station_yaw: float = 0.0
+
+
+@dataclass(frozen=True)
+class Drive:
+    goals: dict                  # robot name -> (x, y, yaw)
+    step: int
+
+
+@dataclass(frozen=True)
+class Measure:
+    program: str                 # 'points' (locate children) or 'resection' (locate parent)
+    step: int
+
+
+@dataclass(frozen=True)
+class Scan:
+    step: int
+
+
+def cycle_actions(steps: list[PlanStep], children_now: dict, parent_name: str = 'parent',
+                  stay_tol_m: float = 0.05) -> list:
+    """The actions of one CPS cycle ending with a scan at the last station."""
+    if not steps:
+        raise ValueError('steps: a plan needs at least one step (the target)')
+    actions: list = []
+    where = {k: tuple(v) for k, v in children_now.items()}
+    for k, s in enumerate(steps):
+        moves = {}
+        for name, xy in s.children_xy.items():
+            cur = where.get(name)
+            if cur is None or np.hypot(xy[0] - cur[0], xy[1] - cur[1]) > stay_tol_m:
+                moves[name] = (float(xy[0]), float(xy[1]), 0.0)
+                where[name] = tuple(xy)
+        if moves:
+            actions.append(Drive(moves, k))
+            actions.append(Measure('points', k))
+        actions.append(Drive({parent_name: (float(s.station_xy[0]), float(s.station_xy[1]),
+                                            float(s.station_yaw))}, k))
+        actions.append(Measure('resection', k))
+    actions.append(Scan(len(steps) - 1))
+    return actions
