@@ -74,18 +74,32 @@ def _validate(params: list[Param], changed) -> SetParametersResult:
     return SetParametersResult(successful=True)
 
 
+def spin_guarded(node, executor) -> None:
+    """Spin until shutdown; an exception escaping a callback is logged with its traceback and
+    the node keeps working (a node never dies on one bad message)."""
+    import traceback
+
+    executor.add_node(node)
+    while rclpy.ok(context=executor.context):
+        try:
+            executor.spin_once(timeout_sec=0.5)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            raise
+        except Exception as e:  # noqa: BLE001 - the safety net of every node
+            node.get_logger().error(
+                f'callback failed, node continues: {e!r}\n{traceback.format_exc()}')
+
+
 def run(node_factory, args=None, executor_factory=None):
-    """The main() of every node: init, spin, shut down cleanly on SIGINT/SIGTERM."""
+    """The main() of every node: init, spin (guarded), shut down cleanly on SIGINT/SIGTERM."""
+    from rclpy.executors import SingleThreadedExecutor
+
     rclpy.init(args=args)
     node = None
     try:
         node = node_factory()
-        if executor_factory is None:
-            rclpy.spin(node)
-        else:
-            ex = executor_factory()
-            ex.add_node(node)
-            ex.spin()
+        ex = executor_factory() if executor_factory is not None else SingleThreadedExecutor()
+        spin_guarded(node, ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

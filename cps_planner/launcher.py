@@ -98,12 +98,14 @@ class NodeProcess:
             except ProcessLookupError:
                 pass
 
-    def stop(self, timeout_s: float = 10.0) -> int | None:
-        """SIGINT to the group, wait, then SIGKILL. Returns the exit code."""
+    def stop(self, timeout_s: float = 10.0, interrupt: bool = True) -> int | None:
+        """SIGINT to the group (unless already sent: a second SIGINT during shutdown kills a
+        node uncleanly), wait, then SIGKILL. Returns the exit code."""
         if self.proc is None:
             return None
         if self.alive():
-            self.signal(signal.SIGINT)
+            if interrupt:
+                self.signal(signal.SIGINT)
             try:
                 self.proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
@@ -165,7 +167,7 @@ class Launcher:
             n.signal(signal.SIGINT)
         codes = {}
         for name, n in self.nodes.items():
-            codes[name] = n.stop(timeout_s)
+            codes[name] = n.stop(timeout_s, interrupt=False)
         return codes
 
     def __enter__(self):

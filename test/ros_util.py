@@ -108,6 +108,17 @@ class Client:
         self.node.destroy_client(cli)
         return fut.result()
 
+    def call_until(self, srv_type, name: str, timeout_s: float = 30.0, request=None):
+        """Call a Trigger-like service until it answers success (a node may still be
+        connecting to its inputs); returns the last response."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            res = self.call(srv_type, name, request, timeout_s=max(1.0, deadline -
+                                                                     time.monotonic()))
+            if res.success or time.monotonic() > deadline:
+                return res
+            time.sleep(0.2)
+
     def close(self):
         self._stop = True
         self.thread.join(timeout=5)
@@ -135,7 +146,7 @@ class Nodes:
     def stop_all(self, check: bool = True) -> dict[str, int | None]:
         for p in self.procs:
             p.signal(signal.SIGINT)
-        codes = {p.spec.name: p.stop(timeout_s=15) for p in self.procs}
+        codes = {p.spec.name: p.stop(timeout_s=15, interrupt=False) for p in self.procs}
         if check:
             bad = {k: v for k, v in codes.items() if v != 0}
             logs = '\n'.join(f'--- {p.spec.name}\n{p.log_text()[-3000:]}' for p in self.procs

@@ -80,7 +80,7 @@ def test_bad_path_is_rejected_and_world_keeps_running(hardware):
 def test_total_station_measures_children(hardware):
     nodes, c = hardware
     c.subscribe('/parent/total_station/points', PointCloud2, qos.MEASUREMENT)
-    res = c.call(Trigger, '/parent/total_station/measure_points')
+    res = c.call_until(Trigger, '/parent/total_station/measure_points')
     assert res.success, res.message
     msg = c.wait_message('/parent/total_station/points', 10)
     assert msg.header.frame_id == 'parent/total_station'
@@ -92,7 +92,7 @@ def test_total_station_measures_children(hardware):
 def test_laser_scan_published(hardware):
     nodes, c = hardware
     c.subscribe('/parent/laser/points', PointCloud2, qos.SCAN)
-    res = c.call(Trigger, '/parent/laser/trigger')
+    res = c.call_until(Trigger, '/parent/laser/trigger')
     assert res.success, res.message
     msg = c.wait_message('/parent/laser/points', 20)
     pts = read_points(msg)

@@ -54,7 +54,7 @@ def _latest(c, topic):
 def test_cps_cycle_estimates_within_covariance(team):
     nodes, c = team
     c.wait_message('/parent/pose', 30)
-    res = c.call(Trigger, '/parent/total_station/measure_points')
+    res = c.call_until(Trigger, '/parent/total_station/measure_points')
     assert res.success, res.message
     for ch in ('child1', 'child2'):
         est = pose_from_msg(c.wait_message(f'/{ch}/pose', 20), expected_frame='map')

@@ -1,0 +1,186 @@
+"""mapper_node: laser scans + the parent's CPS estimate at scan time -> the occupancy grid.
+
+Each scan on `/{parent}/laser/points` (frame `<parent>/laser`) is placed with the parent's
+latest estimate (`/{parent}/pose`) stamped no later than the scan, by algebra alone (no ICP),
+written to `out_dir/scans/` before it is merged, and merged into the voxel model and the 2D grid.
+Publishes `/map` (MAP QoS, stamped with the scan's stamp), `/mapper/model` (downsampled voxel
+centres) and `/mapper/status` (scans, map_stamp_ns, voxels). `/mapper/save` writes
+`model.ply` and `map.yaml`/`map.pgm` to `out_dir`. A restarted mapper reloads every scan from
+disk; a scan replayed by the transient-local topic is recognised by its stamp and kept once.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+import time
+
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import OccupancyGrid
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from cps_msgs_py import qos
+from cps_msgs_py.cloud import CloudError, create_cloud, xyz
+from cps_msgs_py.grid import to_msg
+from cps_msgs_py.node_utils import declare, Param, run
+from cps_msgs_py.pose import pose_from_msg, PoseError, stamp_to_ns
+from cps_msgs_py.topics import LASER_FRAME_SUFFIX, MAP_FRAME, robot_frame, SERVICES, topic
+from cps_planner.core.mapper import Mapper, MapperError, MapperParams
+from cps_sim.map_io import write_map_server
+
+PARAMS = [
+    Param('map_frame', MAP_FRAME, 'world frame id'),
+    Param('parent_name', 'parent', 'name of the parent robot'),
+    Param('laser_frame_suffix', LASER_FRAME_SUFFIX, 'scans must come in <parent>/<suffix>'),
+    Param('laser_height_m', 1.0, 'scanner origin above the parent base, m', (0.0, 10.0)),
+    Param('origin_x', 0.0, 'grid corner x, m'),
+    Param('origin_y', 0.0, 'grid corner y, m'),
+    Param('width', 800, 'grid width, cells', (1, 100000)),
+    Param('height', 600, 'grid height, cells', (1, 100000)),
+    Param('resolution', 0.1, 'grid cell size, m', (0.01, 10.0)),
+    Param('voxel_size_m', 0.1, 'voxel edge of the 3D model, m', (0.005, 10.0)),
+    Param('z_min_m', 0.15, 'obstacle band bottom above the ground, m', (-10.0, 100.0)),
+    Param('z_max_m', 2.5, 'obstacle band top above the ground, m', (-10.0, 100.0)),
+    Param('min_hits', 2, 'in-band points a cell needs to be occupied', (1, 10000)),
+    Param('clear_occupied', True, 'later scans may free occupied cells (majority vote)'),
+    Param('n_azimuth_bins', 1800, 'free-range profile bins per scan', (8, 100000)),
+    Param('free_max_range_m', 30.0, 'cells farther from the scanner are not freed, m',
+          (0.1, 1000.0)),
+    Param('out_dir', '', 'folder for scans/, model.ply and map.yaml (empty: memory only)'),
+    Param('model_max_points', 200000, 'points in the /mapper/model preview', (0, 10000000)),
+]
+
+
+class MapperNode(Node):
+    def __init__(self):
+        super().__init__('mapper_node')
+        p = self.p = declare(self, PARAMS)
+        mp = MapperParams(origin_x=p.origin_x, origin_y=p.origin_y, width=p.width,
+                          height=p.height, resolution=p.resolution, frame_id=p.map_frame,
+                          voxel_size_m=p.voxel_size_m, z_min_m=p.z_min_m, z_max_m=p.z_max_m,
+                          min_hits=p.min_hits, clear_occupied=p.clear_occupied,
+                          n_azimuth_bins=p.n_azimuth_bins,
+                          free_max_range_m=p.free_max_range_m, out_dir=p.out_dir or None)
+        self.out = Path(p.out_dir) if p.out_dir else None
+        resumed = self.out is not None and any((self.out / 'scans').glob('scan_*.json'))
+        self.core = Mapper.load(self.out, mp) if resumed else Mapper(mp)
+        self.laser_frame = robot_frame(p.parent_name, p.laser_frame_suffix)
+        self.poses: list[tuple[int, tuple]] = []       # (stamp_ns, (x, y, z, yaw)) estimates
+        self.pending: list = []                        # scans waiting for a pose estimate
+        self.map_stamp_ns = max((r.stamp_ns for r in self.core.scan_records), default=0)
+        self.map_pub = self.create_publisher(OccupancyGrid, '/map', qos.MAP)
+        self.model_pub = self.create_publisher(PointCloud2, '/mapper/model', qos.MAP)
+        self.status_pub = self.create_publisher(DiagnosticStatus, '/mapper/status', qos.STATUS)
+        self.create_subscription(PoseWithCovarianceStamped,
+                                 topic('/{robot}/pose').name_for(robot=p.parent_name),
+                                 self.on_pose, qos.POSE)
+        self.create_subscription(PointCloud2,
+                                 topic('/{parent}/laser/points').name_for(parent=p.parent_name),
+                                 self.on_scan, qos.SCAN)
+        self.create_service(Trigger, SERVICES['/mapper/save'].name, self.on_save)
+        self.publish()
+        n = len(self.core.scan_records)
+        self.get_logger().info(
+            f'mapper {"resumed with " + str(n) + " scans from " + str(self.out) if resumed else "started"}: '
+            f'{p.width}x{p.height} cells at {p.resolution} m, origin ({p.origin_x:.2f}, '
+            f'{p.origin_y:.2f}), out_dir {p.out_dir or "(none)"}')
+
+    # -- inputs -----------------------------------------------------------------------------
+    def on_pose(self, msg):
+        try:
+            e = pose_from_msg(msg, expected_frame=self.p.map_frame)
+        except PoseError as err:
+            self.get_logger().error(f'parent pose rejected: {err}')
+            return
+        self.poses.append((stamp_to_ns(msg.header.stamp), (e.x_m, e.y_m, e.z_m, e.yaw_rad)))
+        self.poses = self.poses[-1000:]
+        if self.pending:
+            waiting, self.pending = self.pending, []
+            for scan in waiting:
+                self.integrate(*scan)
+
+    def on_scan(self, msg):
+        stamp = stamp_to_ns(msg.header.stamp)
+        scan_id = f'{stamp:020d}'
+        if any(r.scan_id == scan_id for r in self.core.scan_records):
+            self.get_logger().info(f'scan {scan_id} already merged (replay): kept once')
+            return
+        if msg.header.frame_id != self.laser_frame:
+            self.get_logger().error(f'scan {scan_id} rejected: header.frame_id '
+                                    f'{msg.header.frame_id!r}, expected {self.laser_frame!r}')
+            return
+        try:
+            pts = xyz(msg, dtype=np.float32)
+        except (CloudError, ValueError) as err:
+            self.get_logger().error(f'scan {scan_id} rejected: {err}')
+            return
+        self.integrate(scan_id, stamp, pts)
+
+    def pose_at(self, stamp_ns: int):
+        best = None
+        for t, pose in self.poses:
+            if t <= stamp_ns and (best is None or t >= best[0]):
+                best = (t, pose)
+        return None if best is None else best[1]
+
+    def integrate(self, scan_id: str, stamp: int, pts):
+        pose = self.pose_at(stamp)
+        if pose is None:
+            self.pending.append((scan_id, stamp, pts))
+            self.get_logger().warning(f'scan {scan_id}: no parent estimate stamped at or before '
+                                      f'{stamp} yet; holding it ({len(self.pending)} waiting)')
+            return
+        x, y, z, yaw = pose
+        try:
+            rec = self.core.add_scan(pts, (x, y, z + self.p.laser_height_m, yaw), stamp,
+                                     scan_id=scan_id)
+        except MapperError as err:
+            self.get_logger().error(f'scan {scan_id} rejected: {err}')
+            return
+        self.map_stamp_ns = max(self.map_stamp_ns, stamp)
+        t0 = time.perf_counter()
+        self.publish()
+        self.get_logger().info(
+            f'scan {len(self.core.scan_records)} merged at ({x:.3f}, {y:.3f}, yaw {yaw:.4f}): '
+            f'{rec.n_points} points, {rec.n_new_voxels} new voxels ({self.core.n_voxels} total),'
+            f' {rec.times.total_ms:.0f} ms + publish {(time.perf_counter() - t0) * 1e3:.0f} ms')
+
+    # -- outputs ----------------------------------------------------------------------------
+    def publish(self):
+        g = self.core.grid(stamp_ns=self.map_stamp_ns)
+        self.map_pub.publish(to_msg(g))
+        if self.p.model_max_points > 0 and self.core.n_voxels:
+            pts = self.core.model_points(max_points=self.p.model_max_points)
+            self.model_pub.publish(create_cloud(pts, self.p.map_frame, stamp=self.map_stamp_ns))
+        st = self.core.stats()
+        msg = DiagnosticStatus()
+        msg.name = 'mapper'
+        msg.hardware_id = 'mapper_node'
+        msg.message = f'{st.n_scans} scans'
+        vals = {'scans': st.n_scans, 'map_stamp_ns': self.map_stamp_ns, 'voxels': st.n_voxels,
+                'points': st.n_points, 'dropped_nan': st.n_nan_dropped,
+                'dropped_outside': st.n_outside_dropped, 'pending': len(self.pending),
+                'out_dir': self.p.out_dir}
+        msg.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
+        self.status_pub.publish(msg)
+
+    def on_save(self, req, res):
+        if self.out is None:
+            res.success, res.message = False, 'out_dir is not set'
+            return res
+        n = self.core.export_ply(self.out / 'model.ply')
+        write_map_server(self.core.grid(stamp_ns=self.map_stamp_ns), self.out / 'map.yaml')
+        res.success = True
+        res.message = f'model.ply ({n} points) and map.yaml written to {self.out}'
+        self.get_logger().info(res.message)
+        return res
+
+
+def main(args=None):
+    return run(MapperNode, args)
+
+
+if __name__ == '__main__':
+    main()
