@@ -1,0 +1,700 @@
+"""Robot-to-robot visibility and the AND region of the paper (Section IV-B).
+
+A child robot can be positioned by the parent's total station only when the two see each
+other, and it must be seen from the parent's current station P *and* from its next station T
+(the parent re-localises from the children after moving). The AND region is the set of
+known free cells with clearance >= robot radius, visible from both P and T, within the total
+station's working distance [min_range_m, max_range_m] of both, and reachable by a child
+through traversable space.
+
+Sight is cast on the current map with the shared Open3D grid ray caster (`raycast2d`, here
+with collinear wall edges merged into one quad each: same ranges, fewer triangles, a faster
+BVH build): unknown cells block sight by default (an unseen wall may be there). All work is
+cropped to the bounding box of the known area (outside it every cell is unknown, hence
+blocking) and, on maps above WHOLE_BELOW_CELLS, to the window the query needs (both stations'
+discs of radius max_range_m); casters and fans are cached per map analysis and window.
+Cells count as visible when their centre lies within the free range of both fan rays that
+bracket its bearing (conservative next to corners); chosen robot positions are re-checked
+with exact line of sight.
+
+Coordinates: world (x, y) in metres; internally continuous cell coordinates (u, v) =
+(column, row) of the full grid as in `GridMap.world_to_cell_float`. No rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property, lru_cache
+import math
+import time
+import weakref
+
+import numpy as np
+from scipy import ndimage
+
+from cps_planner.core.maps import MapAnalysis
+# the planning cores share one error type (defined with the parent planner), re-exported here
+from cps_planner.core.parent import PlanningError
+from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, TWO_PI
+
+_EIGHT = np.ones((3, 3), dtype=bool)
+
+
+def check_xy(name: str, xy) -> np.ndarray:
+    """`xy` as a float (2,) array; PlanningError naming `name` when not two finite numbers."""
+    try:
+        a = np.asarray(xy, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise PlanningError(name, xy, 'must be two numbers (x, y) in metres') from None
+    if a.shape != (2,) or not np.all(np.isfinite(a)):
+        raise PlanningError(name, xy, 'must be two finite numbers (x, y) in metres')
+    return a
+
+
+def check_xy_array(name: str, xy, min_rows: int = 0) -> np.ndarray:
+    """`xy` as a float (N, 2) array of finite numbers with N >= `min_rows`."""
+    try:
+        a = np.asarray(xy, dtype=float)
+    except (TypeError, ValueError):
+        raise PlanningError(name, xy, 'must be an (N, 2) array of metres') from None
+    if a.ndim == 1 and a.size == 2:
+        a = a.reshape(1, 2)
+    if a.ndim != 2 or a.shape[1] != 2 or not np.all(np.isfinite(a)):
+        raise PlanningError(name, xy, 'must be an (N, 2) array of finite metres')
+    if a.shape[0] < min_rows:
+        raise PlanningError(name, a.tolist(), f'needs at least {min_rows} rows')
+    return a
+
+
+def ms_since(t0: float) -> float:
+    """Milliseconds elapsed since the `time.perf_counter()` value `t0`."""
+    return (time.perf_counter() - t0) * 1e3
+
+
+@dataclass(frozen=True)
+class VisibilityParams:
+    """Line-of-sight and total-station range limits.
+
+    min_range_m / max_range_m: working distance of the total station (m); a child must be
+    within it of both parent stations. unknown_blocks_sight: unknown cells stop sight (the
+    safe default) - when False only occupied cells do. ray_spacing_cells: widest gap between
+    neighbouring rays of a visibility fan at full range (cells).
+    """
+
+    min_range_m: float = 1.3
+    max_range_m: float = 30.0
+    unknown_blocks_sight: bool = True
+    ray_spacing_cells: float = 0.7
+
+    def __post_init__(self):
+        for name in ('min_range_m', 'max_range_m', 'ray_spacing_cells'):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise PlanningError(name, v, 'must be a finite number')
+        if self.min_range_m < 0:
+            raise PlanningError('min_range_m', self.min_range_m, 'must be >= 0')
+        if self.max_range_m <= self.min_range_m:
+            raise PlanningError('max_range_m', self.max_range_m,
+                                f'must be > min_range_m = {self.min_range_m}')
+        if self.ray_spacing_cells <= 0:
+            raise PlanningError('ray_spacing_cells', self.ray_spacing_cells, 'must be > 0')
+
+
+# -- a caster over merged wall faces ---------------------------------------------------------
+def _runs_down(m: np.ndarray):
+    """(column, start row, end row) of the vertical runs of True in `m` (end exclusive)."""
+    r, s, e = _runs_across(np.ascontiguousarray(m.T))
+    return r, s, e
+
+
+def _runs_across(m: np.ndarray):
+    """(row, start column, end column) of the horizontal runs of True in `m` (end
+    exclusive), from the flat indices of run starts and ends in row-major order."""
+    w = m.shape[1]
+    p = np.zeros((m.shape[0], w + 1), dtype=np.int8)
+    p[:, 1:] = m
+    d = np.diff(p, axis=1, append=np.zeros((m.shape[0], 1), np.int8)).ravel()
+    st = np.flatnonzero(d == 1)        # start at column c (index r*(w+1) + c)
+    en = np.flatnonzero(d == -1)       # end (exclusive) at column c
+    return st // (w + 1), st % (w + 1), en % (w + 1)
+
+
+def merged_wall_segments(blocked: np.ndarray) -> np.ndarray:
+    """(S, 4) segments (u0, v0, u1, v1) of the boundary between blocked and free cells of
+    `blocked` (the grid edge is a wall), with collinear unit edges merged into runs."""
+    b = np.pad(np.asarray(blocked, dtype=bool), 1, constant_values=True)
+    ve = b[1:-1, :-1] != b[1:-1, 1:]     # (h, w+1): edge at u = i between rows v, v+1
+    he = b[:-1, 1:-1] != b[1:, 1:-1]     # (h+1, w): edge at v = j between cols u, u+1
+    vu, vs, ve_ = _runs_down(ve)
+    hv, hs, he_ = _runs_across(he)
+    return np.concatenate([np.stack([vu, vs, vu, ve_], axis=1),
+                           np.stack([hs, hv, he_, hv], axis=1)]).astype(np.float32)
+
+
+class MergedFaceCaster(GridRayCaster):
+    """`GridRayCaster` whose scene holds one quad per straight run of wall edges instead of
+    one per cell edge: the same ranges (to float precision) with 2-8x fewer triangles, hence
+    a faster first cast (the BVH build dominates a single planning cycle)."""
+
+    def __init__(self, blocked: np.ndarray):  # noqa: D107 - intentionally not calling super
+        import open3d as o3d
+
+        self.blocked = np.asarray(blocked, dtype=bool)
+        seg = merged_wall_segments(self.blocked)
+        n = seg.shape[0]
+        verts = np.empty((n, 4, 3), dtype=np.float32)
+        zero = np.zeros(n, np.float32)
+        one = np.ones(n, np.float32)
+        verts[:, 0] = np.stack([seg[:, 0], seg[:, 1], zero], axis=1)
+        verts[:, 1] = np.stack([seg[:, 2], seg[:, 3], zero], axis=1)
+        verts[:, 2] = np.stack([seg[:, 2], seg[:, 3], one], axis=1)
+        verts[:, 3] = np.stack([seg[:, 0], seg[:, 1], one], axis=1)
+        base = (np.arange(n, dtype=np.uint32) * 4)[:, None]
+        tris = np.concatenate([base + np.array([0, 1, 2], np.uint32),
+                               base + np.array([0, 2, 3], np.uint32)])
+        self._scene = o3d.t.geometry.RaycastingScene()
+        if n:
+            self._scene.add_triangles(o3d.core.Tensor(verts.reshape(-1, 3)),
+                                      o3d.core.Tensor(tris))
+        self._o3d = o3d
+        self.n_triangles = int(tris.shape[0])
+
+
+# -- per-analysis caches ---------------------------------------------------------------------
+_CACHE: dict = {}
+_CACHE_MAX = 8
+
+
+def cached_for(analysis, key, build):
+    """Object built by `build()` for (`analysis`, `key`), kept while `analysis` lives (the
+    analysis must not be mutated afterwards). MapAnalysis is unhashable, so entries are keyed
+    by id and checked against a weak reference."""
+    k = (id(analysis), key)
+    hit = _CACHE.get(k)
+    if hit is not None and hit[0]() is analysis:
+        return hit[1]
+    obj = build()
+    for kk in [kk for kk, (ref, _) in _CACHE.items() if ref() is None]:
+        del _CACHE[kk]
+    while len(_CACHE) >= _CACHE_MAX:
+        del _CACHE[next(iter(_CACHE))]        # oldest first
+    _CACHE[k] = (weakref.ref(analysis), obj)
+    return obj
+
+
+def known_window(analysis: MapAnalysis, margin: int = 1):
+    """(j0, j1, i0, i1) bounding box of the known (non-unknown) cells grown by `margin`,
+    clipped to the grid; None when nothing is known (cached per analysis)."""
+    def build():
+        known = ~analysis.unknown
+        rows = np.flatnonzero(known.any(axis=1))
+        if rows.size == 0:
+            return None
+        cols = np.flatnonzero(known[rows[0]:rows[-1] + 1].any(axis=0))
+        return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    box = cached_for(analysis, 'known_box', build)
+    if box is None:
+        return None
+    h, w = analysis.unknown.shape
+    return (max(0, box[0] - margin), min(h, box[1] + margin),
+            max(0, box[2] - margin), min(w, box[3] + margin))
+
+
+# -- windows: crop every grid-sized structure to the part a query needs ----------------------
+def window_around(uv, margin_cells: float, bound) -> tuple[int, int, int, int]:
+    """(j0, j1, i0, i1): bounding box of the points `uv` (N, 2) grown by `margin_cells`,
+    clipped to `bound`."""
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    lo = np.floor(uv.min(axis=0) - margin_cells).astype(int)
+    hi = np.ceil(uv.max(axis=0) + margin_cells).astype(int) + 1
+    return (max(bound[0], int(lo[1])), min(bound[1], int(hi[1])),
+            max(bound[2], int(lo[0])), min(bound[3], int(hi[0])))
+
+
+def window_contains(outer, inner) -> bool:
+    return (outer[0] <= inner[0] and outer[1] >= inner[1] and outer[2] <= inner[2]
+            and outer[3] >= inner[3])
+
+
+WHOLE_BELOW_CELLS = 1_500_000
+
+
+def snap_window(win, bound, block: int = 128):
+    """`win` grown outwards to multiples of `block` cells, clipped to `bound` (so nearby
+    queries share one cached structure); the whole `bound` when that has at most
+    WHOLE_BELOW_CELLS cells (one structure per map is then cheaper than several)."""
+    if (bound[1] - bound[0]) * (bound[3] - bound[2]) <= WHOLE_BELOW_CELLS:
+        return bound
+    return (max(bound[0], (win[0] // block) * block), min(bound[1], -(-win[1] // block) * block),
+            max(bound[2], (win[2] // block) * block), min(bound[3], -(-win[3] // block) * block))
+
+
+def windowed(analysis, kind, need, bound, build, keep: int = 6):
+    """The cached object of `kind` for `analysis` whose window contains `need`; otherwise
+    `build(window)` on `need` snapped outwards (within `bound`) is cached and returned."""
+    reg = cached_for(analysis, ('windows', kind), list)
+    for win, obj in reg[::-1]:
+        if window_contains(win, need):
+            return obj
+    win = snap_window(need, bound)
+    obj = build(win)
+    reg.append((win, obj))
+    del reg[:-keep]
+    return obj
+
+
+@dataclass
+class Components:
+    """8-connected components of the traversable cells inside a window: `labels` (window
+    shaped, 0 = not traversable)."""
+
+    window: tuple[int, int, int, int]
+    labels: np.ndarray
+    count: int
+
+    def label_at(self, analysis: MapAnalysis, xy) -> int:
+        """Component label of the robot at world `xy` (its cell, or the nearest traversable
+        cell within one robot radius as `MapAnalysis.nearest_traversable`); 0 if none."""
+        i, j = analysis.grid.world_to_cell(xy[0], xy[1])
+        cell = analysis.nearest_traversable(int(i), int(j))
+        if cell is None:
+            return 0
+        j0, _, i0, _ = self.window
+        return int(self.labels[cell[1] - j0, cell[0] - i0])
+
+
+def components(analysis: MapAnalysis) -> Components:
+    """Traversable components of `analysis` (`MapAnalysis.labels()`, shared with every
+    other user of the analysis; cached)."""
+    def build():
+        if hasattr(analysis, 'labels'):
+            lab, n = analysis.labels()
+            h, w = lab.shape
+            return Components(window=(0, h, 0, w), labels=lab, count=int(n))
+        win = known_window(analysis) or (0, 0, 0, 0)
+        j0, j1, i0, i1 = win
+        lab, n = ndimage.label(analysis.traversable[j0:j1, i0:i1], structure=_EIGHT)
+        return Components(window=win, labels=lab, count=int(n))
+    return cached_for(analysis, 'components', build)
+
+
+@lru_cache(maxsize=16)
+def _disc_offsets(r: int):
+    """Offsets (dj, di) within radius `r` cells, sorted by distance, and their distances."""
+    a = np.arange(-r, r + 1)
+    dj, di = (o.ravel() for o in np.meshgrid(a, a, indexing='ij'))
+    d = np.hypot(dj, di)
+    keep = d <= r
+    order = np.argsort(d[keep], kind='stable')
+    return dj[keep][order], di[keep][order], d[keep][order]
+
+
+def capped_clearance(analysis: MapAnalysis, rows, cols, cap_m: float) -> np.ndarray:
+    """min(clearance, cap_m) (m) of the cells (rows, cols), clearance as
+    `MapAnalysis.clearance_m` (centre distance to the nearest obstacle cell minus half a
+    cell; cells off the grid count as obstacles). Uses the full layer when it has already
+    been computed, else small windows of radius cap_m (no distance transform)."""
+    rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
+    cols = np.atleast_1d(np.asarray(cols, dtype=np.int64))
+    if rows.size == 0:
+        return np.zeros(0)
+    if 'clearance_m' in analysis.__dict__ or not hasattr(analysis, 'obstacle'):
+        return np.minimum(analysis.clearance_m[rows, cols], cap_m)
+    res = analysis.grid.resolution
+    obst = analysis.obstacle
+    h, w = obst.shape
+    r = max(1, int(math.ceil(cap_m / res + 0.5)))
+    dj, di, d = _disc_offsets(r)
+    jj = rows[:, None] + dj[None, :]
+    ii = cols[:, None] + di[None, :]
+    inside = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
+    hit = ~inside
+    hit[inside] = obst[jj[inside], ii[inside]]
+    first = np.argmax(hit, axis=1)
+    any_hit = hit[np.arange(rows.size), first]
+    dist = np.where(any_hit, d[first], np.inf) * res - 0.5 * res
+    return np.clip(dist, 0.0, cap_m)
+
+
+def sight_bound(analysis: MapAnalysis, unknown_blocks_sight: bool = True):
+    """The largest window sight can use: the known area when unknown cells block (outside it
+    every cell blocks), else the whole grid."""
+    if unknown_blocks_sight:
+        return known_window(analysis) or (0, 0, 0, 0)
+    h, w = analysis.free.shape
+    return (0, h, 0, w)
+
+
+class SightMap:
+    """Line of sight on one map analysis inside a window of the grid (cells outside it
+    block): the blocking mask, its ray caster (built on first use) and a cache of visibility
+    fans per origin. Queries must stay inside the window."""
+
+    def __init__(self, analysis: MapAnalysis, unknown_blocks_sight: bool = True,
+                 ray_spacing_cells: float = 0.7, window=None):
+        self.analysis = analysis
+        self.grid = analysis.grid
+        self.unknown_blocks_sight = bool(unknown_blocks_sight)
+        self.ray_spacing_cells = float(ray_spacing_cells)
+        bound = sight_bound(analysis, self.unknown_blocks_sight)
+        self.window = bound if window is None else window
+        j0, j1, i0, i1 = self.window
+        if self.unknown_blocks_sight:
+            self.blocked = ~analysis.free[j0:j1, i0:i1]   # unknown and uncertain cells block
+        else:
+            self.blocked = analysis.occupied[j0:j1, i0:i1]
+        self.offset_uv = np.array([self.window[2], self.window[0]], dtype=float)
+        self._caster = None
+        self._fans: dict = {}
+        self.build_ms = 0.0
+
+    # -- coordinates --------------------------------------------------------------------------
+    def xy_to_uv(self, xy) -> np.ndarray:
+        """World (N, 2) metres -> full-grid continuous cell coordinates (N, 2)."""
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        u, v = self.grid.world_to_cell_float(xy[:, 0], xy[:, 1])
+        return np.stack([u, v], axis=1)
+
+    def uv_to_xy(self, uv) -> np.ndarray:
+        """Full-grid continuous cell coordinates (N, 2) -> world (N, 2) metres."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        x, y = self.grid.cell_to_world(uv[:, 0] - 0.5, uv[:, 1] - 0.5)
+        return np.stack([np.asarray(x, float), np.asarray(y, float)], axis=1)
+
+    @property
+    def caster(self) -> GridRayCaster:
+        if self._caster is None:
+            t0 = time.perf_counter()
+            self._caster = MergedFaceCaster(self.blocked)
+            self.build_ms = ms_since(t0)
+        return self._caster
+
+    # -- queries ------------------------------------------------------------------------------
+    def line_of_sight(self, a_xy, b_xy) -> np.ndarray:
+        """(M,) bool: nothing blocks the straight line between the world points a and b
+        (broadcast (M, 2) / (2,)). A point in a blocking cell sees nothing."""
+        a = self.xy_to_uv(a_xy) - self.offset_uv
+        b = self.xy_to_uv(b_xy) - self.offset_uv
+        a, b = np.broadcast_arrays(a, b)
+        if self.blocked.size == 0:
+            return np.zeros(a.shape[0], dtype=bool)
+        return self.caster.segments_clear(a, b)
+
+    def n_rays(self, max_range_m: float) -> int:
+        return rays_for_range(max_range_m / self.grid.resolution, self.ray_spacing_cells)
+
+    def fan(self, xy, max_range_m: float) -> np.ndarray:
+        """Free ranges (cells) of a full fan of `n_rays(max_range_m)` rays from world `xy`
+        (ray r at angle 2*pi*r/n in cell coordinates); cached per origin."""
+        uv = self.xy_to_uv(xy)[0]
+        key = (round(float(uv[0]), 6), round(float(uv[1]), 6), float(max_range_m))
+        r = self._fans.get(key)
+        if r is None:
+            n = self.n_rays(max_range_m)
+            rc = max_range_m / self.grid.resolution
+            if self.blocked.size == 0:
+                r = np.zeros(n)
+            else:
+                r = self.caster.cast_fans((uv - self.offset_uv)[None], n, rc)[0]
+            if len(self._fans) > 256:
+                self._fans.clear()
+            self._fans[key] = r
+        return r
+
+    def visible_points(self, xy, max_range_m: float, pts_uv: np.ndarray,
+                       dist_cells: np.ndarray | None = None) -> np.ndarray:
+        """(K,) bool: the full-grid points `pts_uv` (K, 2) lie within the free range of both
+        fan rays that bracket their bearing from world `xy` (and within `max_range_m`).
+        Conservative next to corners; a corner poking between two rays (< ray spacing) can
+        still slip through, so positions that matter get an exact `line_of_sight` check."""
+        o = self.xy_to_uv(xy)[0]
+        r = self.fan(xy, max_range_m)
+        n = r.shape[0]
+        du = pts_uv[:, 0].astype(np.float32) - np.float32(o[0])
+        dv = pts_uv[:, 1].astype(np.float32) - np.float32(o[1])
+        if dist_cells is None:
+            dist_cells = np.hypot(du, dv)
+        ang = np.arctan2(dv, du)
+        ang *= np.float32(n / TWO_PI)
+        lo = np.floor(ang).astype(np.int64)
+        # conservative: within the free range of both rays bracketing the point's bearing
+        return (dist_cells <= r[lo % n]) & (dist_cells <= r[(lo + 1) % n])
+
+    def visibility_field(self, xy, max_range_m: float, min_range_m: float = 0.0) -> np.ndarray:
+        """(h, w) bool mask of the cells whose centres are visible from world `xy` at a
+        distance in [min_range_m, max_range_m]."""
+        out = np.zeros(self.grid.shape, dtype=bool)
+        o = self.xy_to_uv(xy)[0]
+        rc = max_range_m / self.grid.resolution
+        j0, j1, i0, i1 = _disc_window(self.window, o, rc)
+        if j1 <= j0 or i1 <= i0:
+            return out
+        jj, ii = np.mgrid[j0:j1, i0:i1]
+        pts = np.stack([ii.ravel() + 0.5, jj.ravel() + 0.5], axis=1)
+        d = np.hypot(pts[:, 0] - o[0], pts[:, 1] - o[1])
+        ok = (d <= rc) & (d >= min_range_m / self.grid.resolution)
+        ok[ok] = self.visible_points(xy, max_range_m, pts[ok], d[ok])
+        out[j0:j1, i0:i1] = ok.reshape(j1 - j0, i1 - i0)
+        return out
+
+
+def _disc_window(window, o_uv, radius_cells):
+    """Intersection of `window` (j0, j1, i0, i1) with the bounding box of a disc."""
+    j0, j1, i0, i1 = window
+    return (max(j0, int(math.floor(o_uv[1] - radius_cells))),
+            min(j1, int(math.ceil(o_uv[1] + radius_cells)) + 1),
+            max(i0, int(math.floor(o_uv[0] - radius_cells))),
+            min(i1, int(math.ceil(o_uv[0] + radius_cells)) + 1))
+
+
+def sight_map(analysis: MapAnalysis, params: VisibilityParams | None = None,
+              need=None) -> SightMap:
+    """A cached `SightMap` of `analysis` for the blocking rule in `params` whose window
+    contains `need` ((j0, j1, i0, i1); None: the whole known area)."""
+    params = params or VisibilityParams()
+    bound = sight_bound(analysis, params.unknown_blocks_sight)
+    need = bound if need is None else need
+    kind = ('sight', params.unknown_blocks_sight, params.ray_spacing_cells)
+    return windowed(analysis, kind, need, bound, lambda win: SightMap(
+        analysis, params.unknown_blocks_sight, params.ray_spacing_cells, win))
+
+
+def pair_window(analysis: MapAnalysis, xy, params: VisibilityParams):
+    """The window that sight between the points `xy` (N, 2) and everything within
+    max_range_m of them needs."""
+    g = analysis.grid
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    u, v = g.world_to_cell_float(xy[:, 0], xy[:, 1])
+    return window_around(np.stack([u, v], axis=1), params.max_range_m / g.resolution + 2,
+                         sight_bound(analysis, params.unknown_blocks_sight))
+
+
+def line_of_sight(analysis: MapAnalysis, a_xy, b_xy,
+                  unknown_blocks_sight: bool = True) -> np.ndarray:
+    """(M,) bool line of sight between world points on the current map (see SightMap)."""
+    vis = VisibilityParams(unknown_blocks_sight=unknown_blocks_sight)
+    pts = np.concatenate([np.asarray(a_xy, float).reshape(-1, 2),
+                          np.asarray(b_xy, float).reshape(-1, 2)])
+    g = analysis.grid
+    u, v = g.world_to_cell_float(pts[:, 0], pts[:, 1])
+    need = window_around(np.stack([u, v], axis=1), 2,
+                         sight_bound(analysis, unknown_blocks_sight))
+    return sight_map(analysis, vis, need).line_of_sight(a_xy, b_xy)
+
+
+def visibility_field(analysis: MapAnalysis, xy, max_range_m: float, min_range_m: float = 0.0,
+                     unknown_blocks_sight: bool = True) -> np.ndarray:
+    """(h, w) bool mask of cells visible from world `xy` within [min_range_m, max_range_m]."""
+    xy = check_xy('xy', xy)
+    if not (math.isfinite(max_range_m) and max_range_m > 0):
+        raise PlanningError('max_range_m', max_range_m, 'must be finite and > 0')
+    vis = VisibilityParams(max_range_m=max_range_m, unknown_blocks_sight=unknown_blocks_sight)
+    return sight_map(analysis, vis, pair_window(analysis, [xy], vis)).visibility_field(
+        xy, max_range_m, min_range_m)
+
+
+# -- the AND region --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AndRegion:
+    """Cells from which a child sees both parent stations (paper Section IV-B).
+
+    `rows`, `cols`: full-grid indices of the region's cells; `labels`: their traversable
+    component label (a child can reach a cell iff its own label matches); `window`:
+    (j0, j1, i0, i1) of the full grid that was searched; `shape`: the full grid's shape.
+    `parent_xy` / `target_xy`: the two stations (m). `stages_ms`: time per stage.
+    `grid_geometry`: (resolution, origin_x, origin_y, origin_yaw) for `xy`.
+    """
+
+    shape: tuple[int, int]
+    window: tuple[int, int, int, int]
+    rows: np.ndarray
+    cols: np.ndarray
+    labels: np.ndarray
+    parent_xy: np.ndarray
+    target_xy: np.ndarray
+    reason: str = ''
+    stages_ms: dict = field(default_factory=dict)
+    grid_geometry: tuple = (0.1, 0.0, 0.0, 0.0)
+
+    @property
+    def count(self) -> int:
+        return int(self.rows.shape[0])
+
+    @property
+    def is_empty(self) -> bool:
+        return self.count == 0
+
+    @cached_property
+    def xy(self) -> np.ndarray:
+        """(K, 2) world coordinates (m) of the cell centres."""
+        return self.xy_of(np.arange(self.count))
+
+    def xy_of(self, idx) -> np.ndarray:
+        """(len(idx), 2) world centres (m) of the cells `idx`."""
+        return _cells_to_xy(self.grid_geometry, self.rows[idx], self.cols[idx])
+
+    @cached_property
+    def index_image(self) -> np.ndarray:
+        """Window-shaped int64 image: index of each cell in `rows`/`cols`, -1 elsewhere."""
+        j0, j1, i0, i1 = self.window
+        img = np.full((j1 - j0, i1 - i0), -1, dtype=np.int64)
+        img[self.rows - j0, self.cols - i0] = np.arange(self.count)
+        return img
+
+    def near(self, row: int, col: int, radius_cells: int) -> np.ndarray:
+        """Indices of the region's cells in the square of half-side `radius_cells` around
+        cell (row, col)."""
+        j0, j1, i0, i1 = self.window
+        img = self.index_image
+        a, b = max(0, row - radius_cells - j0), max(0, row + radius_cells + 1 - j0)
+        c, d = max(0, col - radius_cells - i0), max(0, col + radius_cells + 1 - i0)
+        sub = img[a:b, c:d].ravel()
+        return sub[sub >= 0]
+
+    @cached_property
+    def mask(self) -> np.ndarray:
+        """(h, w) bool mask of the region."""
+        m = np.zeros(self.shape, dtype=bool)
+        m[self.rows, self.cols] = True
+        return m
+
+    def for_label(self, label: int) -> np.ndarray:
+        """(K,) bool: cells reachable by a robot in traversable component `label`."""
+        if label <= 0:
+            return np.zeros(self.count, dtype=bool)
+        return self.labels == label
+
+
+def and_region(analysis: MapAnalysis, parent_xy, target_xy,
+               params: VisibilityParams | None = None, reach_from_xy=None) -> AndRegion:
+    """The AND region between the parent's current station `parent_xy` and its next station
+    `target_xy` (world metres): traversable cells (known free, clearance >= robot radius)
+    visible from both, at a distance in [min_range_m, max_range_m] from both. With
+    `reach_from_xy` ((N, 2) robot positions) only cells reachable through traversable space
+    from at least one of them are kept."""
+    params = params or VisibilityParams()
+    p = check_xy('parent_xy', parent_xy)
+    t = check_xy('target_xy', target_xy)
+    sight = sight_map(analysis, params, pair_window(analysis, [p, t], params))
+    comps = components(analysis)
+    reach = None
+    if reach_from_xy is not None:
+        pts = check_xy_array('reach_from_xy', reach_from_xy)
+        reach = sorted({comps.label_at(analysis, q) for q in pts} - {0})
+    return _and_region(sight, comps, p, t, params, reach)
+
+
+def _geometry(grid) -> tuple:
+    return (grid.resolution, grid.origin_x, grid.origin_y, grid.origin_yaw)
+
+
+def _cells_to_xy(geom, rows, cols) -> np.ndarray:
+    """(K, 2) world centres of cells (rows, cols) for geometry (res, ox, oy, yaw)."""
+    res, ox, oy, yaw = geom
+    u = (np.asarray(cols, dtype=float) + 0.5) * res
+    v = (np.asarray(rows, dtype=float) + 0.5) * res
+    if yaw != 0.0:
+        c, s = math.cos(yaw), math.sin(yaw)
+        u, v = c * u - s * v, s * u + c * v
+    return np.stack([u + ox, v + oy], axis=1)
+
+
+def _empty_region(sight: SightMap, p, t, reason, stages):
+    z = np.zeros(0, dtype=np.int64)
+    return AndRegion(shape=sight.grid.shape, window=(0, 0, 0, 0), rows=z, cols=z,
+                     labels=np.zeros(0, np.int32), parent_xy=p, target_xy=t, reason=reason,
+                     stages_ms=stages, grid_geometry=_geometry(sight.grid))
+
+
+def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityParams,
+                reach_labels=None) -> AndRegion:
+    t0 = time.perf_counter()
+    stages = {}
+    g = sight.grid
+    res = g.resolution
+    rmax = params.max_range_m / res
+    rmin = params.min_range_m / res
+    uv = sight.xy_to_uv(np.stack([p, t]))
+    po, to = uv[0], uv[1]
+    if not (g.in_bounds(int(math.floor(po[0])), int(math.floor(po[1])))):
+        raise PlanningError('parent_xy', p.tolist(), 'lies outside the grid')
+    if not (g.in_bounds(int(math.floor(to[0])), int(math.floor(to[1])))):
+        raise PlanningError('target_xy', t.tolist(), 'lies outside the grid')
+    if reach_labels is not None and len(reach_labels) == 0:
+        return _empty_region(sight, p, t, 'no robot stands in a traversable component',
+                             {'and_region_ms': ms_since(t0)})
+    sep = float(np.hypot(*(po - to)))
+    if sep > 2.0 * rmax:
+        return _empty_region(sight, p, t, f'stations {sep * res:.1f} m apart, more than '
+                             f'twice max_range_m', {'and_region_ms': ms_since(t0)})
+    # window: both discs' bounding boxes inside the known area (and the components' window)
+    win = _disc_window(sight.window, po, rmax)
+    win = _disc_window(win, to, rmax)
+    cw = comps.window
+    win = (max(win[0], cw[0]), min(win[1], cw[1]), max(win[2], cw[2]), min(win[3], cw[3]))
+    j0, j1, i0, i1 = win
+    if j1 <= j0 or i1 <= i0:
+        return _empty_region(sight, p, t, 'no known cell within range of both stations',
+                             {'and_region_ms': ms_since(t0)})
+    # the lens of the two discs, row by row: column spans from the half-chords, which
+    # also trims the window to the rows the lens covers
+    cv = np.arange(j0, j1, dtype=float) + 0.5
+    with np.errstate(invalid='ignore'):
+        hp = np.sqrt(rmax * rmax - (cv - po[1]) ** 2)
+        ht = np.sqrt(rmax * rmax - (cv - to[1]) ** 2)
+    lo = np.maximum(po[0] - hp, to[0] - ht) - 0.5       # cell centre u = i + 0.5
+    hi = np.minimum(po[0] + hp, to[0] + ht) - 0.5
+    row_ok = np.flatnonzero(np.isfinite(lo) & np.isfinite(hi) & (hi >= lo))
+    if row_ok.size == 0:
+        stages['and_region_ms'] = ms_since(t0)
+        return _empty_region(sight, p, t, 'no known cell within range of both stations',
+                             stages)
+    j0, j1 = j0 + int(row_ok[0]), j0 + int(row_ok[-1]) + 1
+    lo, hi = lo[row_ok[0]:row_ok[-1] + 1], hi[row_ok[0]:row_ok[-1] + 1]
+    i0 = max(i0, int(math.floor(np.nanmin(lo))))
+    i1 = min(i1, int(math.ceil(np.nanmax(hi))) + 1)
+    win = (j0, j1, i0, i1)
+    lab = comps.labels[j0 - cw[0]:j1 - cw[0], i0 - cw[2]:i1 - cw[2]]
+    if reach_labels is None:
+        cand = lab > 0
+    elif len(reach_labels) == 1:
+        cand = lab == reach_labels[0]
+    else:
+        cand = np.isin(lab, reach_labels)
+    ci = np.arange(i0, i1, dtype=float)
+    cand &= (ci[None, :] >= lo[:, None]) & (ci[None, :] <= hi[:, None])
+    # the small discs inside min_range of each station
+    for o in (po, to):
+        a0, a1, b0, b1 = _disc_window(win, o, rmin)
+        if a1 > a0 and b1 > b0:
+            du = np.arange(b0, b1) + 0.5 - o[0]
+            dv = np.arange(a0, a1) + 0.5 - o[1]
+            near = dv[:, None] ** 2 + du[None, :] ** 2 < rmin * rmin
+            cand[a0 - j0:a1 - j0, b0 - i0:b1 - i0] &= ~near
+    rr, cc = np.nonzero(cand)
+    stages['and_candidates_ms'] = ms_since(t0)
+    if rr.size == 0:
+        stages['and_region_ms'] = ms_since(t0)
+        return _empty_region(sight, p, t, 'no traversable cell within the working distance '
+                             'of both stations', stages)
+    rows = rr + j0
+    cols = cc + i0
+    labels = lab[rr, cc]
+    pts = np.empty((rows.size, 2), dtype=np.float32)
+    pts[:, 0] = cols
+    pts[:, 1] = rows
+    pts += np.float32(0.5)
+    if sight._caster is None:
+        _ = sight.caster
+        stages['sight_caster_ms'] = sight.build_ms
+    t1 = time.perf_counter()
+    ok = sight.visible_points(p, params.max_range_m, pts)
+    stages['fan_parent_ms'] = ms_since(t1)
+    t1 = time.perf_counter()
+    ok[ok] = sight.visible_points(t, params.max_range_m, pts[ok])
+    stages['fan_target_ms'] = ms_since(t1)
+    rows, cols, labels = rows[ok], cols[ok], labels[ok]
+    stages['and_region_ms'] = ms_since(t0)
+    reason = '' if rows.size else 'no traversable cell in range is visible from both stations'
+    return AndRegion(shape=g.shape, window=win, rows=rows, cols=cols, labels=labels,
+                     parent_xy=p, target_xy=t, reason=reason, stages_ms=stages,
+                     grid_geometry=_geometry(g))
