@@ -60,11 +60,14 @@ class CropBox:
 def known_box(grid: GridMap, margin_cells: int = CROP_MARGIN_CELLS) -> CropBox:
     """Bounding box of the known (>= 0) cells of `grid`, grown by `margin_cells` and clipped
     to the grid. An all-unknown grid gives an empty box at (0, 0)."""
-    known = grid.data >= 0
-    rows = np.flatnonzero(known.any(axis=1))
+    d = grid.data
+    if d.size == 0:
+        return CropBox(0, 0, 0, 0, grid.shape)
+    # known means >= 0: a row/column maximum >= 0 (int8 reductions, no temporary masks)
+    rows = np.flatnonzero(d.max(axis=1) >= 0)
     if rows.size == 0:
         return CropBox(0, 0, 0, 0, grid.shape)
-    cols = np.flatnonzero(known[rows[0]:rows[-1] + 1].any(axis=0))
+    cols = np.flatnonzero(d[rows[0]:rows[-1] + 1].max(axis=0) >= 0)
     h, w = grid.shape
     return CropBox(i0=max(0, int(cols[0]) - margin_cells), j0=max(0, int(rows[0]) - margin_cells),
                    i1=min(w, int(cols[-1]) + 1 + margin_cells),
@@ -87,11 +90,44 @@ def crop_grid(grid: GridMap, box: CropBox) -> GridMap:
     return out
 
 
+def _dilate_axis0(m: np.ndarray, r: int) -> np.ndarray:
+    """OR over the centred window [k - r, k + r] along axis 0 (nothing beyond the ends)."""
+    n = m.shape[0]
+    width = 2 * r + 1
+    win, cur = m, 1  # win[k] = OR of m[k : k + cur]
+    while cur < width:
+        step = min(cur, width - cur)
+        nxt = win.copy()
+        if step < n:
+            nxt[:n - step] |= win[step:]
+        win, cur = nxt, cur + step
+    out = np.empty_like(m)
+    if r < n:
+        out[r:] = win[:n - r]
+    # the first r rows see a window cut by the start: prefix ORs up to k + r
+    head = min(r, n)
+    pre = np.logical_or.accumulate(m[:min(2 * r, n)], axis=0)
+    idx = np.minimum(np.arange(head) + r, pre.shape[0] - 1)
+    out[:head] = pre[idx]
+    return out
+
+
+def dilate_box(mask: np.ndarray, ry: int, rx: int) -> np.ndarray:
+    """Cells within a (2 ry + 1) x (2 rx + 1) box of a True cell of `mask` (beyond the
+    array: False). Shifted ORs with doubling steps: O(log r) boolean passes per axis."""
+    out = np.asarray(mask, dtype=bool)
+    if ry > 0:
+        out = _dilate_axis0(out, int(ry))
+    if rx > 0:
+        out = np.ascontiguousarray(_dilate_axis0(np.ascontiguousarray(out.T), int(rx)).T)
+    return out
+
+
 def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
     """Cells whose squared centre distance (cells^2) to some True cell of `mask` is below
     the integer `d2_limit` (`d2_limit` <= 1: `mask` itself). Written as a union of
-    axis-aligned rectangle maxima, each separable, so the cost is a few passes over the
-    array whatever the radius."""
+    axis-aligned boxes, each a few shifted ORs, so the cost is a few passes over the
+    array."""
     mask = np.asarray(mask, dtype=bool)
     if d2_limit <= 1 or not mask.any():
         return mask.copy()
@@ -101,11 +137,9 @@ def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
     # half height b(a) of the disc column at horizontal offset a (inside[a, 0] is True)
     b = r - np.argmax(inside[:, ::-1], axis=1)
     out = np.zeros(mask.shape, dtype=bool)
-    u8 = mask.view(np.uint8)
     for bb in np.unique(b):
         aa = int(a[b == bb].max())  # widest column offset with that half height
-        out |= ndimage.maximum_filter(u8, size=(2 * int(bb) + 1, 2 * aa + 1),
-                                      mode='constant', cval=0).view(bool)
+        out |= dilate_box(mask, int(bb), aa)
     return out
 
 
@@ -151,26 +185,31 @@ class MapAnalysis:
         return clearance
 
     def clearance_at(self, i, j, window_m: float = 3.0) -> np.ndarray:
-        """Exact clearance (m, as `clearance_m`) of cells (i, j) (arrays), from windows of
-        half-size `window_m` around each; falls back to the full layer for cells with no
-        obstacle within `window_m`."""
+        """Exact clearance (m, as `clearance_m`) of cells (i, j) (arrays), from square
+        windows of half-size `window_m` around each, doubled for the cells that have no
+        obstacle within their window (no full distance transform)."""
         i = np.atleast_1d(np.asarray(i, dtype=np.int64))
         j = np.atleast_1d(np.asarray(j, dtype=np.int64))
         res = self.grid.resolution
         h, w = self.obstacle.shape
+        out = np.full(i.shape, np.inf)
+        todo = np.arange(i.size)
         r = max(1, int(math.ceil(window_m / res)))
-        off = np.arange(-r, r + 1)
-        dj, di = (o.ravel() for o in np.meshgrid(off, off, indexing='ij'))
-        d = np.hypot(di, dj)
-        jj = j[:, None] + dj[None, :]
-        ii = i[:, None] + di[None, :]
-        ok = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
-        win = self.obstacle[np.clip(jj, 0, h - 1), np.clip(ii, 0, w - 1)] & ok
-        dmin = np.where(win, d[None, :], np.inf).min(axis=1)
-        out = np.maximum(dmin * res - 0.5 * res, 0.0)
-        far = ~(dmin <= r)
-        if far.any():
-            out[far] = self.clearance_m[j[far], i[far]]
+        while todo.size:
+            off = np.arange(-r, r + 1)
+            dj, di = (o.ravel() for o in np.meshgrid(off, off, indexing='ij'))
+            d = np.hypot(di, dj)
+            jj = j[todo, None] + dj[None, :]
+            ii = i[todo, None] + di[None, :]
+            ok = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
+            win = self.obstacle[np.clip(jj, 0, h - 1), np.clip(ii, 0, w - 1)] & ok
+            dmin = np.where(win, d[None, :], np.inf).min(axis=1)
+            found = dmin <= r  # within the inscribed disc: nothing outside can be nearer
+            out[todo[found]] = np.maximum(dmin[found] * res - 0.5 * res, 0.0)
+            todo = todo[~found]
+            if r >= max(h, w):
+                break  # no obstacle at all: clearance stays inf
+            r *= 2
         return out
 
     def potential(self) -> np.ndarray:

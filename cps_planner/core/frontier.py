@@ -1,0 +1,170 @@
+"""Borders between known free and unknown space, and parent candidates by K-means (Sec. IV-A-1).
+
+Steps, as in the paper: (1) border cells: known free cells 4-adjacent to an unknown cell (the
+cyan lines of Fig. 4; walls, red, are occupied cells 4-adjacent to known free cells); border
+fragments (8-connected) shorter than `min_fragment_m` are noise and dropped. (2) Candidate
+points scattered uniformly over the band of cells closer than `band_m` to a kept border cell
+that are traversable (clearance >= robot radius) and reachable from the robot. (3) K-means
+(scikit-learn, `n_init` fixed, `random_state=seed`) with
+k = clip(max(F, round(B / cluster_length_m)), 1, k_max), B the total length and F the number of
+the border fragments that have band points (so two distant fragments never share one
+centroid). (4) Each centroid snapped to its cluster's band point nearest to it: a valid cell
+(reachable, clearance >= robot radius) inside the band even when the cluster is bent.
+
+Lengths in metres; cells (i, j) = (column, row) of the analysis grid. No rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from cps_planner.core.maps import dilate_box, MapAnalysis
+
+_EIGHT = np.ones((3, 3), dtype=bool)
+_POOL = []  # lazily created threadpoolctl controller
+
+
+def _single_thread():
+    """Context limiting OpenMP to one thread: K-means on a few hundred points gains nothing
+    from threads, and on a loaded 2-core machine OpenMP spin-waits cost 10-100x."""
+    if not _POOL:
+        from threadpoolctl import ThreadpoolController
+        _POOL.append(ThreadpoolController())
+    return _POOL[0].limit(limits=1, user_api='openmp')
+
+
+@dataclass(frozen=True)
+class FrontierParams:
+    band_m: float = 1.5             # candidate points lie closer than this to the border
+    min_fragment_m: float = 0.5     # border fragments shorter than this are ignored
+    cluster_length_m: float = 5.0   # L0: one K-means cluster per this much border
+    k_max: int = 16                 # at most this many candidates
+    n_samples: int = 800            # band points scattered for the clustering
+    kmeans_n_init: int = 1          # K-means restarts (fixed for determinism and speed)
+
+
+@dataclass(frozen=True)
+class Frontier:
+    """Borders and candidate cells of one analysis grid.
+
+    `border` (h, w): kept border cells; `walls` (h, w): occupied cells next to known free;
+    `fragment_labels` (h, w) int: 8-connected border fragment of each cell (0 none, dropped
+    fragments included); `samples_ij` (N, 2) band points (cells), `sample_cluster` (N,);
+    `centroids_uv` (k, 2) K-means centroids (continuous cell coordinates); `candidates_ij`
+    (K, 2) snapped, unique candidate cells (K <= k).
+    """
+
+    border: np.ndarray
+    walls: np.ndarray
+    fragment_labels: np.ndarray
+    n_fragments: int
+    n_fragments_kept: int
+    border_length_m: float
+    clustered_length_m: float
+    samples_ij: np.ndarray
+    sample_cluster: np.ndarray
+    centroids_uv: np.ndarray
+    candidates_ij: np.ndarray
+    k: int
+
+    @property
+    def empty(self) -> bool:
+        return self.candidates_ij.shape[0] == 0
+
+
+def neighbours4(mask: np.ndarray) -> np.ndarray:
+    """Cells with a 4-neighbour in `mask` (the cell itself not included)."""
+    out = np.zeros(mask.shape, dtype=bool)
+    out[1:] |= mask[:-1]
+    out[:-1] |= mask[1:]
+    out[:, 1:] |= mask[:, :-1]
+    out[:, :-1] |= mask[:, 1:]
+    return out
+
+
+def border_cells(analysis: MapAnalysis, min_fragment_m: float = 0.5):
+    """(border, walls, fragment_labels, fragment_length_m, keep) of `analysis`: raw border
+    cells with their 8-connected fragments, each fragment's length (cells x resolution) and
+    whether it is kept (length >= `min_fragment_m`); `border` holds the kept cells only."""
+    raw = analysis.free & neighbours4(analysis.unknown)
+    walls = analysis.occupied & neighbours4(analysis.free)
+    labels, n = ndimage.label(raw, structure=_EIGHT)
+    idx = np.flatnonzero(raw)
+    lab = labels.ravel()[idx]
+    length = np.bincount(lab, minlength=n + 1).astype(float) * analysis.resolution
+    length[0] = 0.0
+    keep = length >= min_fragment_m
+    keep[0] = False
+    border = np.zeros(raw.shape, bool)
+    border.ravel()[idx[keep[lab]]] = True
+    return border, walls, labels, length, keep
+
+
+def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
+                  params: FrontierParams | None = None, seed: int = 0) -> Frontier:
+    """Border cells and K-means candidate cells (see the module docstring). `reachable`
+    (h, w): traversable cells reachable from the robot."""
+    from sklearn.cluster import KMeans  # heavy import, only where clustering is used
+
+    p = params or FrontierParams()
+    res = analysis.resolution
+    border, walls, labels, length, keep = border_cells(analysis, p.min_fragment_m)
+    n_frag = int(length.size - 1)
+    n_kept = int(keep.sum())
+    border_len = float(length[keep].sum())
+    none = np.zeros((0, 2), np.int64)
+
+    def result(samples=none, clusters=np.zeros(0, np.int64), cents=np.zeros((0, 2)),
+               cands=none, k=0, used=0.0):
+        return Frontier(border=border, walls=walls, fragment_labels=labels, n_fragments=n_frag,
+                        n_fragments_kept=n_kept, border_length_m=border_len,
+                        clustered_length_m=used, samples_ij=samples, sample_cluster=clusters,
+                        centroids_uv=cents, candidates_ij=cands, k=k)
+
+    if n_kept == 0:
+        return result()
+    band_cells = p.band_m / res
+    r = int(math.ceil(band_cells))
+    # square superset of the band (separable maximum), then an exact distance check
+    square = dilate_box(border, r, r)
+    flat = np.flatnonzero(square & reachable)
+    jj, ii = np.divmod(flat, border.shape[1])
+    if ii.size == 0:
+        return result()
+    rng = np.random.default_rng(seed)
+    m = min(ii.size, 2 * p.n_samples)
+    pick = rng.choice(ii.size, size=m, replace=False) if m < ii.size else rng.permutation(m)
+    s_ij = np.stack([ii[pick], jj[pick]], axis=1)
+    bj, bi = np.divmod(np.flatnonzero(border), border.shape[1])
+    tree = cKDTree(np.stack([bi, bj], axis=1).astype(float))
+    dist, idx = tree.query(s_ij.astype(float), k=1, distance_upper_bound=band_cells)
+    ok = dist < band_cells
+    s_ij, idx = s_ij[ok][:p.n_samples], idx[ok][:p.n_samples]
+    if s_ij.shape[0] == 0:
+        return result()
+    frag = np.unique(labels[bj[idx], bi[idx]])
+    used = float(length[frag].sum())
+    k = max(frag.size, int(round(used / p.cluster_length_m)))
+    k = int(min(max(k, 1), p.k_max, s_ij.shape[0]))
+    x = (s_ij + 0.5) * res
+    km = KMeans(n_clusters=k, n_init=p.kmeans_n_init, random_state=int(seed) % (2 ** 32))
+    with _single_thread():
+        cl = km.fit_predict(x)
+    cents = km.cluster_centers_ / res  # continuous cell coordinates
+    cands = []
+    for c in range(k):
+        members = s_ij[cl == c]
+        if members.shape[0] == 0:
+            continue
+        # the cluster's band point nearest to its centroid: a valid cell (reachable,
+        # clearance >= robot radius) that stays in the band even when the cluster bends
+        d2 = ((members + 0.5 - cents[c]) ** 2).sum(axis=1)
+        cands.append(members[int(np.argmin(d2))])
+    cands = np.array(cands, dtype=np.int64).reshape(-1, 2)
+    _, first = np.unique(cands, axis=0, return_index=True)
+    cands = cands[np.sort(first)]
+    return result(s_ij, cl.astype(np.int64), cents, cands, k, used)

@@ -1,0 +1,234 @@
+"""Expected newly scanned area S of candidate scan positions (Sec. IV-A-2, Eq. 1).
+
+S counts the cells within the scanner's range that are visible from a candidate and unknown
+now, under the paper's assumption that nothing but the obstacles measured so far exists
+(unknown is see-through; known occupied cells and the grid's edge block). Visibility: fans of
+rays cast with Open3D's RaycastingScene against the wall faces of the occupied cells, as the
+shared `raycast2d.GridRayCaster` does, but with collinear faces merged (`merged_wall_faces`:
+same ranges, ~3x cheaper scene); a cell is visible when its centre lies within the free range
+of the ray nearest in angle (the convention of `raycast2d.visible_cells` with
+`include_hit=False`).
+
+Counting is vectorised over candidates x cells with one precomputed disc template of
+offsets, distances and ray bins. With `stride` s > 1 the plane around each candidate is tiled
+by s x s blocks; a block counts its unknown cells when its centre is visible. Stride 1 is the
+exact per-cell count; stride 2 (default, half the rays) was ~2.5x faster on a mid-campaign
+800 x 600 map (16 candidates: 9-12 ms against 22-29 ms) and within 1.5 % of stride 1 for
+S > 2000 cells, within ~200 cells below that.
+
+Units: ranges in cells unless a name says `_m`; cells (i, j) = (column, row). No rclpy.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+import math
+
+import numpy as np
+
+from cps_planner.core.maps import MapAnalysis
+from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, TWO_PI, visible_cells
+
+
+@dataclass(frozen=True)
+class GainParams:
+    range_m: float = 20.0           # scanner's maximum range
+    stride: int = 2                 # block size (cells) of the count; 1 = exact per cell
+    ray_spacing_cells: float = 0.7  # ray spacing at full range, per unit of stride
+    n_rays: int | None = None       # rays per candidate; None: from range and spacing
+
+
+@dataclass(frozen=True)
+class GainResult:
+    """S of each candidate plus what is needed to redraw it.
+
+    `new_cells` (K,): unknown cells visible (block-weighted at stride > 1);
+    `ranges_cells` (K, n_rays): free range of ray r at angle 2*pi*r/n_rays from each
+    candidate's cell centre; `window_ij0` (i0, j0): source-grid index of the window's
+    corner the ranges were cast in (origins are candidate cell centres either way).
+    """
+
+    new_cells: np.ndarray
+    ranges_cells: np.ndarray
+    n_rays: int
+    range_cells: float
+    stride: int
+    window_ij0: tuple[int, int]
+
+
+def merged_wall_faces(blocked: np.ndarray):
+    """Vertices (V, 3) and triangles (T, 3) of the vertical faces between blocked and free
+    cells (grid edge included), like `raycast2d.wall_faces`, but with collinear unit faces
+    merged into one quad per straight run: the same surfaces with ~5x fewer triangles,
+    which makes Open3D's BVH build (paid on the first cast of a new scene) ~3x cheaper."""
+    b = np.pad(np.asarray(blocked, dtype=bool), 1, constant_values=True)
+    quads = []
+    # faces at u = i (between columns i-1 and i), running along v; then faces at v = j
+    for edges, vertical in ((b[1:-1, :-1] != b[1:-1, 1:], True),
+                            (b[:-1, 1:-1] != b[1:, 1:-1], False)):
+        m = np.ascontiguousarray(edges.T) if vertical else edges  # runs along the last axis
+        rows, n = m.shape
+        padded = np.zeros((rows, n + 1), bool)  # a False column ends every line's last run
+        padded[:, :n] = m
+        flat = padded.ravel()
+        starts = np.flatnonzero(flat[1:] & ~flat[:-1]) + 1
+        if flat[0]:
+            starts = np.concatenate([[0], starts])
+        ends = np.flatnonzero(flat[:-1] & ~flat[1:]) + 1  # run [start, end), same line
+        line, a0 = np.divmod(starts, n + 1)
+        a1 = ends - line * (n + 1)
+        if vertical:   # line = u, run along v from a0 to a1
+            quads.append(np.stack([line, a0, line, a1], axis=1))
+        else:          # line = v, run along u
+            quads.append(np.stack([a0, line, a1, line], axis=1))
+    seg = np.concatenate(quads).astype(np.float32)
+    k = seg.shape[0]
+    verts = np.zeros((k, 4, 3), np.float32)
+    verts[:, 0, :2] = seg[:, 0:2]
+    verts[:, 1, :2] = seg[:, 2:4]
+    verts[:, 2, :2] = seg[:, 2:4]
+    verts[:, 3, :2] = seg[:, 0:2]
+    verts[:, 2:, 2] = 1.0
+    base = (np.arange(k, dtype=np.uint32) * 4)[:, None]
+    tris = np.concatenate([base + np.array([0, 1, 2], np.uint32),
+                           base + np.array([0, 2, 3], np.uint32)])
+    return verts.reshape(-1, 3), tris
+
+
+def cast_fans_merged(blocked: np.ndarray, origins_uv, n_rays: int,
+                     max_range_cells: float) -> np.ndarray:
+    """(K, n_rays) free ranges (cells) of full fans from `origins_uv` (not in blocked
+    cells), ray r at angle 2*pi*r/n_rays: `GridRayCaster.cast_fans` on merged faces."""
+    import open3d as o3d  # heavy import, only where ray casting is used
+
+    o = np.atleast_2d(np.asarray(origins_uv, dtype=np.float32))
+    verts, tris = merged_wall_faces(blocked)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(tris))
+    ang = np.arange(n_rays) * (TWO_PI / n_rays)
+    k = o.shape[0]
+    rays = np.zeros((k, n_rays, 6), np.float32)
+    rays[:, :, 0:2] = o[:, None, :]
+    rays[:, :, 2] = 0.5
+    rays[:, :, 3] = np.cos(ang)[None, :]
+    rays[:, :, 4] = np.sin(ang)[None, :]
+    t = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))['t_hit'].numpy()
+    return np.minimum(t, np.float32(max_range_cells)).reshape(k, n_rays)
+
+
+@lru_cache(maxsize=16)
+def _template(range_cells: float, n_rays: int, stride: int):
+    """Blocks of the disc around a candidate cell: anchor offsets (dj, di) of each block's
+    first cell, the block centre's distance (cells) from the candidate's cell centre and its
+    ray bin. Sorted by distance."""
+    s = int(stride)
+    c0 = (s - 1) // 2
+    nb = int(math.ceil(range_cells / s)) + 1
+    a = np.arange(-nb, nb + 1)
+    bj, bi = np.meshgrid(a, a, indexing='ij')
+    cu = s * bi + s / 2.0 - c0 - 0.5  # block centre relative to the candidate cell centre
+    cv = s * bj + s / 2.0 - c0 - 0.5
+    dist = np.hypot(cu, cv)
+    inside = dist <= range_cells
+    cu, cv, dist = cu[inside], cv[inside], dist[inside]
+    bins = np.rint(np.arctan2(cv, cu) * (n_rays / TWO_PI)).astype(np.int64) % n_rays
+    dj = (s * bj[inside] - c0).astype(np.int64)
+    di = (s * bi[inside] - c0).astype(np.int64)
+    order = np.argsort(dist, kind='stable')
+    return dj[order], di[order], dist[order].astype(np.float32), bins[order].astype(np.int32)
+
+
+def block_sums(mask: np.ndarray, s: int) -> np.ndarray:
+    """out[j, i] = number of True cells of `mask` in [j, j+s) x [i, i+s) (zero beyond)."""
+    m = mask.astype(np.uint8)
+    if s == 1:
+        return m
+    h, w = m.shape
+    out = np.zeros((h, w), np.uint8)
+    for dy in range(s):
+        for dx in range(s):
+            out[:h - dy, :w - dx] += m[dy:, dx:]
+    return out
+
+
+def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells: float,
+                  stride: int = 2, n_rays: int | None = None,
+                  ray_spacing_cells: float = 0.7):
+    """For each origin cell (K, 2) (i, j) of a window: the number of `weight` cells visible
+    within `range_cells` (rays stopped by `blocked` and the window's edge).
+
+    Cells beyond the window count nothing. Returns (counts (K,), ranges (K, n_rays), n_rays).
+    """
+    cells = np.asarray(cells_ij, dtype=np.int64).reshape(-1, 2)
+    s = int(stride)
+    if n_rays is None:
+        n_rays = rays_for_range(range_cells, ray_spacing_cells * s)
+    k = cells.shape[0]
+    if k == 0:
+        return np.zeros(0), np.zeros((0, n_rays)), n_rays
+    ranges = cast_fans_merged(blocked, cells + 0.5, n_rays, range_cells)
+    dj, di, dist, bins = _template(float(range_cells), int(n_rays), s)
+    # block sums over zero margins just wide enough for every disc: no bounds checks
+    h, w = np.shape(weight)
+    lo = np.maximum(0, -(cells.min(axis=0) + [di.min(), dj.min()]))
+    hi = np.maximum(0, cells.max(axis=0) + [di.max(), dj.max()] + s - [w, h])
+    weight = np.asarray(weight, dtype=bool)
+    if lo.any() or hi.any():
+        weight = np.pad(weight, ((lo[1], hi[1]), (lo[0], hi[0])))
+    wsum = block_sums(weight, s)
+    w = wsum.shape[1]
+    c = cells + lo
+    flat = (c[:, 1:2] * w + c[:, 0:1]) + (dj * w + di)[None, :]
+    vals = wsum.ravel()[flat]
+    visible = dist[None, :] <= ranges[:, bins]
+    counts = (vals * visible).sum(axis=1, dtype=np.int64).astype(float)
+    return counts, ranges, n_rays
+
+
+def expected_new_cells(analysis: MapAnalysis, cells_ij, params: GainParams | None = None
+                       ) -> GainResult:
+    """S of candidate cells `cells_ij` (K, 2) of `analysis.grid`: unknown cells visible
+    within the scanner's range, unknown treated as free. Works on a window of the source
+    grid around the candidates (outside `analysis`'s crop every cell is unknown and free
+    for the rays; beyond the source grid nothing exists and rays stop)."""
+    p = params or GainParams()
+    cells = np.asarray(cells_ij, dtype=np.int64).reshape(-1, 2)
+    res = analysis.resolution
+    rc = p.range_m / res
+    if cells.shape[0] == 0:
+        n = p.n_rays or rays_for_range(rc, p.ray_spacing_cells * p.stride)
+        return GainResult(np.zeros(0), np.zeros((0, n)), n, rc, p.stride, (0, 0))
+    box = analysis.box
+    ci0, cj0 = (box.i0, box.j0) if box is not None else (0, 0)
+    sh, sw = box.source_shape if box is not None else analysis.grid.shape
+    ah, aw = analysis.occupied.shape
+    src = cells + np.array([ci0, cj0])
+    # window: candidates +- range, clipped to the source grid (whose edge stops the rays)
+    m = int(math.ceil(rc)) + p.stride + 1
+    i0, j0 = max(0, int(src[:, 0].min()) - m), max(0, int(src[:, 1].min()) - m)
+    i1, j1 = min(sw, int(src[:, 0].max()) + m + 1), min(sh, int(src[:, 1].max()) + m + 1)
+    # outside the analysed crop every cell is unknown and free for the rays
+    blocked = np.zeros((j1 - j0, i1 - i0), bool)
+    unknown = np.ones((j1 - j0, i1 - i0), bool)
+    a0, a1 = max(i0, ci0), min(i1, ci0 + aw)
+    b0, b1 = max(j0, cj0), min(j1, cj0 + ah)
+    if a1 > a0 and b1 > b0:
+        win = (slice(b0 - j0, b1 - j0), slice(a0 - i0, a1 - i0))
+        crop = (slice(b0 - cj0, b1 - cj0), slice(a0 - ci0, a1 - ci0))
+        blocked[win] = analysis.occupied[crop]
+        unknown[win] = analysis.unknown[crop]
+    counts, ranges, n_rays = count_visible(blocked, unknown, src - np.array([i0, j0]), rc,
+                                           p.stride, p.n_rays, p.ray_spacing_cells)
+    return GainResult(new_cells=counts, ranges_cells=ranges, n_rays=n_rays, range_cells=rc,
+                      stride=p.stride, window_ij0=(i0, j0))
+
+
+def visible_mask(blocked: np.ndarray, cell_ij, range_cells: float, n_rays: int | None = None,
+                 ray_spacing_cells: float = 0.7) -> np.ndarray:
+    """(h, w) bool: the cells the stride-1 count sees from cell `cell_ij` = (i, j) (centre
+    within the free range of the nearest ray), for drawing and checking."""
+    n_rays = n_rays or rays_for_range(range_cells, ray_spacing_cells)
+    o = (cell_ij[0] + 0.5, cell_ij[1] + 0.5)
+    ranges = GridRayCaster(blocked).cast_fans([o], n_rays, range_cells)[0]
+    return visible_cells(blocked.shape, o, ranges.astype(np.float32).astype(float),
+                         range_cells, include_hit=False).mask(blocked.shape)
