@@ -86,10 +86,11 @@ def build_params(args, world, out: Path) -> dict:
                         'width': int(math.ceil((x1 - x0 + 2 * margin) / g.resolution)),
                         'height': int(math.ceil((y1 - y0 + 2 * margin) / g.resolution)),
                         'resolution': float(g.resolution)},
-        'planner_node': {'seed': int(args.seed), 'parent_strategy': args.parent_strategy,
-                         'child_strategy': args.child_strategy,
-                         **{k: v for k, v in PARENT_STRATEGIES[args.parent_strategy].items()
-                            if k != 'rule'}},
+        'parent_planner_node': {'seed': int(args.seed),
+                                'parent_strategy': args.parent_strategy,
+                                **{k: v for k, v in PARENT_STRATEGIES[args.parent_strategy]
+                                   .items() if k != 'rule'}},
+        'child_planner_node': {'seed': int(args.seed), 'child_strategy': args.child_strategy},
         'coordinator_node': {'max_scans': int(args.max_scans)},
     }
     _deep_update(doc.setdefault('/**', {}).setdefault('ros__parameters', {}), shared)
@@ -274,7 +275,8 @@ def main(argv=None) -> int:
           f'start {world.start_xy}, {args.children} children, seed {args.seed}, out {out}',
           flush=True)
     kill_node, kill_at = (args.kill.split(':') + [''])[:2] if args.kill else ('', '')
-    specs = [NodeSpec(name=n, module=m, params_files=[str(params_file)]) for n, m in NODES]
+    specs = [NodeSpec(name=n, module=m, params_files=[str(params_file)],
+                      rename=(n != 'planner_node')) for n, m in NODES]
     stop = {'flag': False}
     signal.signal(signal.SIGINT, lambda *a: stop.__setitem__('flag', True))
     signal.signal(signal.SIGTERM, lambda *a: stop.__setitem__('flag', True))

@@ -24,10 +24,12 @@ class NodeSpec:
     params: dict = field(default_factory=dict)      # -p name:=value overrides
     args: list[str] = field(default_factory=list)   # extra arguments before --ros-args
     restart: bool = True
+    rename: bool = True       # -r __node:=name (not for a process holding several nodes)
 
     def command(self) -> list[str]:
-        cmd = [sys.executable, '-m', self.module, *self.args, '--ros-args',
-               '-r', f'__node:={self.name}']
+        cmd = [sys.executable, '-m', self.module, *self.args, '--ros-args']
+        if self.rename:
+            cmd += ['-r', f'__node:={self.name}']
         for f in self.params_files:
             cmd += ['--params-file', str(f)]
         for k, v in self.params.items():
