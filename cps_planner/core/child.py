@@ -72,6 +72,7 @@ class ChildParams:
     refine_rounds: int = 1
     strategy: str = 'score'
     keep_inside: bool = True
+    min_line_angle_rad: float = math.radians(20.0)   # hard: lines of sight from T apart
 
     def __post_init__(self):
         for name in ('alpha_c', 'beta_c', 'd_target_m', 'clearance_cap_m',
@@ -83,6 +84,9 @@ class ChildParams:
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise PlanningError(name, v, 'must be a finite number > 0')
+        if not (0.0 <= self.min_line_angle_rad < math.pi / 2):
+            raise PlanningError('min_line_angle_rad', self.min_line_angle_rad,
+                                'must be in [0, pi/2)')
         if not (0.0 <= self.theta_target_rad <= math.pi):
             raise PlanningError('theta_target_rad', self.theta_target_rad,
                                 'must be in [0, pi]')
@@ -297,6 +301,15 @@ class _Search:
             return self._terms(xy, clear) + self.params.alpha_c * line
         return score, 1.0
 
+    def _line_ok(self, xy, placed_xy) -> np.ndarray:
+        """(K,) bool: from T, the line of sight to `xy` is at least min_line_angle_rad
+        (modulo pi) from every placed child's; a resection needs children spread in angle."""
+        if len(placed_xy) == 0 or self.params.min_line_angle_rad <= 0:
+            return np.ones(xy.shape[0], dtype=bool)
+        gap = bearing_gap(self._bearing(xy)[:, None],
+                          self._bearing(np.asarray(placed_xy).reshape(-1, 2))[None, :])
+        return (np.minimum(gap, np.pi - gap) >= self.params.min_line_angle_rad).all(axis=1)
+
     def _clear_of(self, xy, placed_xy) -> np.ndarray:
         """(K,) bool: `xy` keeps min_separation_m from every placed child."""
         if len(placed_xy) == 0:
@@ -340,6 +353,11 @@ class _Search:
             lo, hi = self.vis.min_range_m, self.vis.max_range_m
             ok = (dp >= lo) & (dp <= hi) & (dt >= lo) & (dt <= hi) & self._sees_both(q)
             fixed[np.flatnonzero(fixed)[~ok]] = False
+        # children that stay must also be spread in angle seen from T: keep the first
+        for k in np.flatnonzero(fixed)[1:]:
+            prev = self.kids[np.flatnonzero(fixed[:k])]
+            if not self._line_ok(self.kids[k][None], prev)[0]:
+                fixed[k] = False
         return fixed
 
     # -- the search -----------------------------------------------------------------------------
@@ -394,11 +412,14 @@ class _Search:
             d2 = ((sxy[:, None, :] - sxy[None, :, :]) ** 2).sum(-1)
             m[~(allow_a[:, None] & allow_b[None, :])] = -np.inf
             m[d2 < self.params.min_separation_m ** 2] = -np.inf
+            gap = bearing_gap(s_bear[:, None], s_bear[None, :])
+            m[np.minimum(gap, np.pi - gap) < self.params.min_line_angle_rad] = -np.inf
             np.fill_diagonal(m, -np.inf)
             flat = int(np.argmax(m))
             if not np.isfinite(m.flat[flat]):
-                return self._invalid('no pair of AND cells keeps min_separation_m apart and '
-                                     'is reachable by both children', targets, ~fixed, sxy)
+                return self._invalid('no pair of AND cells keeps min_separation_m apart, '
+                                     'min_line_angle_rad apart in angle and is reachable by '
+                                     'both children', targets, ~fixed, sxy)
             ia, ib = divmod(flat, m.shape[1])
             if allow_a[ib] and allow_b[ia]:   # both orientations valid: the shorter travel
                 keep = np.hypot(*(sxy[ia] - self.kids[a_k])) + \
@@ -448,9 +469,11 @@ class _Search:
         sc = score_fn(sxy, s_clear)
         sc[s_lab != self.kid_labels[k]] = -np.inf
         sc[~self._clear_of(sxy, others)] = -np.inf
+        sc[~self._line_ok(sxy, others)] = -np.inf
         ix = int(np.argmax(sc))
         if not np.isfinite(sc[ix]):
-            return f'no AND cell for child {k} keeps min_separation_m from the others'
+            return (f'no AND cell for child {k} keeps min_separation_m and '
+                    'min_line_angle_rad from the others')
         targets[k] = sxy[ix]
         return None
 
@@ -466,7 +489,7 @@ class _Search:
         cand = reg.near(int(j), int(i), rad)
         cand = cand[reg.labels[cand] == self.kid_labels[k]]
         c_xy = reg.xy_of(cand)
-        keep = self._clear_of(c_xy, others)
+        keep = self._clear_of(c_xy, others) & self._line_ok(c_xy, others)
         cand, c_xy = cand[keep], c_xy[keep]
         if cand.size == 0:
             return False
@@ -493,7 +516,8 @@ class _Search:
         p_xy = [self.kids[k] for k in np.flatnonzero(fixed)]
         for k in free:
             allow = np.flatnonzero(reg.for_label(int(self.kid_labels[k])))
-            allow = allow[self._clear_of(reg.xy_of(allow), p_xy)]
+            axy = reg.xy_of(allow)
+            allow = allow[self._clear_of(axy, p_xy) & self._line_ok(axy, p_xy)]
             if allow.size == 0:
                 return self._invalid(f'no AND cell for child {k} keeps min_separation_m from '
                                      'the others', targets, ~fixed)
@@ -508,6 +532,11 @@ class _Search:
         return self._finish(targets, fixed, np.zeros((0, 2)))
 
     def _finish(self, targets, fixed, samples):
+        ang = angles_between(targets, self.t)[np.triu_indices(self.n, 1)]
+        if np.minimum(ang, np.pi - ang).min() < self.params.min_line_angle_rad - 1e-9:
+            return self._invalid('children too close in angle seen from the target station '
+                                 f'({np.degrees(np.minimum(ang, np.pi - ang).min()):.1f} deg '
+                                 f'< min_line_angle_rad)', targets, ~fixed, samples)
         d = np.hypot(targets[:, 0] - self.t[0], targets[:, 1] - self.t[1])
         term = self._terms(targets, self._clearance_at(targets))
         bear = self._bearing(targets)

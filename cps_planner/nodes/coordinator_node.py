@@ -163,8 +163,12 @@ class CoordinatorNode(Node):
         self.state_pub.publish(msg)
 
     def log(self, text: str, warn: bool = False):
-        (self.get_logger().warning if warn else self.get_logger().info)(
-            f'[scan {self.scans} cycle {self.cycle}] {text}')
+        line = f'[scan {self.scans} cycle {self.cycle}] {text}'
+        # rclpy requires one severity per call site
+        if warn:
+            self.get_logger().warning(line)
+        else:
+            self.get_logger().info(line)
 
     # -- the state machine ------------------------------------------------------------------
     def tick(self):

@@ -92,8 +92,10 @@ class TotalStationNode(Node):
         res.success = len(seen) > 0
         res.message = f'epoch {self.epochs}: measured {seen}' + (
             f'; not measured {rejected}' if rejected else '')
-        log = self.get_logger().info if not rejected else self.get_logger().warning
-        log(f'measure_{program}: {res.message}')
+        if rejected:   # rclpy requires one severity per call site
+            self.get_logger().warning(f'measure_{program}: {res.message}')
+        else:
+            self.get_logger().info(f'measure_{program}: {res.message}')
         return res
 
 

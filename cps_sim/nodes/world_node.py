@@ -40,7 +40,7 @@ PARAMS = [
     Param('marker_height_m', 0.6, 'child marker height above ground in m', (0.0, 10.0)),
     Param('robot_collisions', False, 'stop a robot that would touch another robot'),
     Param('flying_children', False, 'children fly (ignore 2D obstacles, keep line of sight)'),
-    Param('sim_rate', 20.0, 'simulated seconds per wall second', (0.1, 1000.0)),
+    Param('sim_rate', 50.0, 'simulated seconds per wall second', (0.1, 1000.0)),
     Param('tick_hz', 50.0, 'wall-clock update rate in Hz', (1.0, 1000.0)),
     Param('status_period_s', 1.0, 'wall period of status/truth republishing in s', (0.05, 60.0)),
 ]
@@ -120,10 +120,12 @@ class WorldNode(Node):
         for st in changed:
             self.publish_truth(st.name)
             self.publish_status(st.name)
-            level = self.get_logger().warning if st.state == 'failed' else \
-                self.get_logger().info
-            level(f'{st.name}: {st.state} goal {st.goal_id} at ({st.x_m:.2f}, {st.y_m:.2f}) '
-                  f'travel {st.travel_m:.1f} m {st.reason}')
+            line = (f'{st.name}: {st.state} goal {st.goal_id} at ({st.x_m:.2f}, {st.y_m:.2f}) '
+                    f'travel {st.travel_m:.1f} m {st.reason}')
+            if st.state == 'failed':   # rclpy requires one severity per call site
+                self.get_logger().warning(line)
+            else:
+                self.get_logger().info(line)
         self._since_status += 1.0 / self.p.tick_hz
         if self._since_status >= self.p.status_period_s:
             self._since_status = 0.0

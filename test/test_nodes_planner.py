@@ -1,0 +1,133 @@
+"""planner_node alone over real DDS: fed a map and poses by the test, it publishes a parent
+target and child targets that agree with the core's answer; bad input is rejected by name."""
+import sys
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from nav_msgs.msg import OccupancyGrid, Path
+from nav_msgs.srv import GetPlan
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
+
+from cps_msgs_py import qos
+from cps_msgs_py.grid import to_msg
+from cps_msgs_py.pose import path_from_msg, pose_from_msg, pose_stamped, pose_to_msg
+from cps_planner.core.planner import CpsPlanner, PlannerParams
+from cps_sim.world import load_world
+from ros_util import Client, Nodes, ROOT, ros_domain, wait_for
+
+sys.path.insert(0, str(ROOT / 'test'))
+from planning_maps import reveal  # noqa: E402
+
+WORLD = ROOT / 'worlds' / 'default_campus.yaml'
+KIDS = np.array([[22.0, 32.0], [22.0, 28.0]])
+MAP_STAMP = 5_000_000_000
+
+
+def _vals(m):
+    return {kv.key: kv.value for kv in m.values}
+
+
+@pytest.fixture(scope='module')
+def planner(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp('planner')
+    world = load_world(str(WORLD))
+    grid = reveal(world.grid, world.start_xy, 20.0)
+    grid.stamp_ns = MAP_STAMP
+    with ros_domain() as dom:
+        nodes = Nodes(dom, tmp)
+        proc = nodes.start('planner_node', 'cps_planner.nodes.planner_node',
+                           params_files=[ROOT / 'config' / 'cps.yaml'],
+                           params={'use_sim_time': False})
+        c = Client(dom)
+        for t, cls, q in (('/planner/parent_target', PoseStamped, qos.PLAN),
+                          ('/planner/subgoals', Path, qos.PLAN),
+                          ('/planner/child1/target', PoseStamped, qos.PLAN),
+                          ('/planner/child2/target', PoseStamped, qos.PLAN),
+                          ('/planner/child1/targets', Path, qos.PLAN),
+                          ('/planner/parent/path', Path, qos.PLAN),
+                          ('/planner/status', DiagnosticStatus, qos.STATUS),
+                          ('/planner/timings', DiagnosticArray, qos.STATUS),
+                          ('/planner/candidates', MarkerArray, qos.MARKERS)):
+            c.subscribe(t, cls, q)
+        map_pub = c.publisher('/map', OccupancyGrid, qos.MAP)
+        pose_pubs = {r: c.publisher(f'/{r}/pose', PoseWithCovarianceStamped, qos.POSE)
+                     for r in ('parent', 'child1', 'child2')}
+        pose_pubs['parent'].publish(pose_to_msg(*world.start_xy, 0.0, 0.0, None, 'map', 1))
+        for k, r in enumerate(('child1', 'child2')):
+            pose_pubs[r].publish(pose_to_msg(*KIDS[k], 0.0, 0.0, None, 'map', 1))
+        map_pub.publish(to_msg(grid))
+        try:
+            yield nodes, c, proc, grid, world, map_pub, pose_pubs
+        finally:
+            c.close()
+            nodes.stop_all(check=True)
+
+
+def test_plan_agrees_with_core(planner):
+    nodes, c, proc, grid, world, *_ = planner
+    st = c.wait_message('/planner/status', 60, pred=lambda m: _vals(m)['state'] == 'planned')
+    v = _vals(st)
+    assert int(v['map_stamp_ns']) == MAP_STAMP
+    core = CpsPlanner(PlannerParams(), seed=1).plan(grid, world.start_xy, KIDS)
+    assert core.state == 'planned'
+    tgt = pose_from_msg(c.wait_message('/planner/parent_target', 10))
+    best = core.parent.target_xy
+    assert (tgt.x_m, tgt.y_m) == pytest.approx(best, abs=1e-6)
+    sub = path_from_msg(c.wait_message('/planner/subgoals', 10))
+    assert sub[-1, :2] == pytest.approx(core.target_xy, abs=1e-6)
+    assert len(sub) == len(core.steps)
+    for k, name in enumerate(('child1', 'child2')):
+        t = pose_from_msg(c.wait_message(f'/planner/{name}/target', 10))
+        assert (t.x_m, t.y_m) == pytest.approx(tuple(core.steps[0].children_xy[k]), abs=1e-6)
+    path = path_from_msg(c.wait_message('/planner/parent/path', 10))
+    assert path[0, :2] == pytest.approx(world.start_xy, abs=1e-6)
+    assert path[-1, :2] == pytest.approx(core.steps[0].parent_xy, abs=1e-6)
+    timing = c.wait_message('/planner/timings', 10)
+    assert any(kv.key == 'total_ms' for s in timing.status for kv in s.values)
+    assert c.wait_message('/planner/candidates', 10).markers
+
+
+def test_get_plan_and_replan(planner):
+    nodes, c, proc, grid, world, *_ = planner
+    req = GetPlan.Request()
+    req.start = pose_stamped(*world.start_xy, 0.0, 0.0, 'map', 0)
+    req.goal = pose_stamped(world.start_xy[0] + 8.0, world.start_xy[1], 0.0, 0.0, 'map', 0)
+    res = c.call(GetPlan, '/planner/get_plan', req)
+    xy = path_from_msg(res.plan)
+    assert len(xy) >= 2 and xy[-1, 0] == pytest.approx(world.start_xy[0] + 8.0, abs=1e-6)
+    n = len(c.messages('/planner/status'))
+    assert c.call(Trigger, '/planner/replan').success
+    c.wait_message('/planner/status', 30, count=n + 1)
+    # an unreachable goal (inside a building) gives an empty plan and a logged reason
+    req.goal = pose_stamped(10.0, 45.0, 0.0, 0.0, 'map', 0)
+    assert len(c.call(GetPlan, '/planner/get_plan', req).plan.poses) == 0
+    wait_for(lambda: 'no safe path' in proc.log_text(), 10, 'unreachable goal logged')
+
+
+def test_bad_inputs_are_rejected_and_node_keeps_planning(planner):
+    nodes, c, proc, grid, world, map_pub, pose_pubs = planner
+    bad = to_msg(grid)
+    bad.data = bad.data[:-7]
+    map_pub.publish(bad)
+    wait_for(lambda: 'map rejected' in proc.log_text() and "'data'" in proc.log_text(), 15,
+             'wrong data length logged')
+    framed = to_msg(grid)
+    framed.header.frame_id = 'odom'
+    map_pub.publish(framed)
+    wait_for(lambda: "'odom'" in proc.log_text(), 15, 'wrong map frame logged')
+    nan = pose_to_msg(1.0, 2.0, 0.0, 0.0, None, 'map', 2)
+    nan.pose.pose.position.y = float('nan')
+    pose_pubs['child1'].publish(nan)
+    wait_for(lambda: 'pose of child1 rejected' in proc.log_text(), 15, 'NaN pose logged')
+    odom = pose_to_msg(1.0, 2.0, 0.0, 0.0, None, 'odom', 3)
+    pose_pubs['parent'].publish(odom)
+    wait_for(lambda: 'pose of parent rejected' in proc.log_text(), 15, 'wrong frame logged')
+    assert proc.alive()
+    # the last good map is still planned on
+    n = len(c.messages('/planner/status'))
+    assert c.call(Trigger, '/planner/replan').success
+    st = c.wait_message('/planner/status', 30, count=n + 1)
+    assert _vals(st)['state'] == 'planned'
