@@ -32,7 +32,7 @@ test: $(STAMP) clean-shm
 	@-$(VENV)/bin/fastdds shm clean >/dev/null 2>&1 || true
 
 demo: $(STAMP) clean-shm
-	$(PY) -m cps_planner.demo --out $(OUT) --seed $(SEED)
+	$(PY) -m cps_planner.campaign --world worlds/default_campus.yaml --out $(OUT) --seed $(SEED)
 
 results: $(STAMP)
 	$(PY) bench/results.py

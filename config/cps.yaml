@@ -23,7 +23,7 @@ world_node:
     marker_height_m: 0.6  # child marker height above ground in m [0.0, 10.0]
     robot_collisions: false  # stop a robot that would touch another robot
     flying_children: false  # children fly (ignore 2D obstacles, keep line of sight)
-    sim_rate: 50.0  # simulated seconds per wall second [0.1, 1000.0]
+    sim_rate: 200.0  # simulated seconds per wall second [0.1, 1000.0]
     tick_hz: 50.0  # wall-clock update rate in Hz [1.0, 1000.0]
     status_period_s: 1.0  # wall period of status/truth republishing in s [0.05, 60.0]
 
