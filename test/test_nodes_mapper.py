@@ -52,7 +52,8 @@ def test_scan_becomes_map_at_the_estimate(mapper):
     pose_pub.publish(pose_to_msg(22.0, 30.0, 0.0, 0.0, np.eye(6) * 1e-6, 'map', 1))
     assert c.call_until(Trigger, '/parent/laser/trigger').success
     st = c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == 1)
-    g = from_msg(c.wait_message('/map', 10, pred=lambda g: any(g.data)))
+    g = from_msg(c.wait_message(
+        '/map', 10, pred=lambda g: g.header.stamp.sec + g.header.stamp.nanosec > 0))
     assert (g.width, g.height) == (840, 640)
     # the start is free, the L-building's south wall (y = 36 m) 6 m north is occupied
     assert g.value_at(22.0, 30.0) == 0
