@@ -354,7 +354,12 @@ def collect_metrics(args, world, reachable, obs, result, out: Path, wall_s: floa
         err = float(math.hypot(e.x_m - t.x_m, e.y_m - t.y_m))
         sigma = float(math.sqrt(max(e.cov[0, 0] + e.cov[1, 1], 0.0)))
     st = obs.values('/cps/state')
-    plan_ms = [t['total_ms'] for t in obs.timings if 'total_ms' in t]
+    # one plan cycle = the parent planner's and the child planner's parts of one plan stamp
+    cycles: dict[float, float] = {}
+    for t in obs.timings:
+        if 'total_ms' in t and 'plan_stamp_ns' in t:
+            cycles[t['plan_stamp_ns']] = cycles.get(t['plan_stamp_ns'], 0.0) + t['total_ms']
+    plan_ms = list(cycles.values())
     ptravel = travel(obs.parent)
     scans_on_disk = len(list((out / 'scans').glob('*.json'))) if (out / 'scans').exists() else 0
     return {

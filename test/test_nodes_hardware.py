@@ -100,3 +100,47 @@ def test_laser_scan_published(hardware):
     assert pts.shape[0] > 50_000
     r = np.sqrt(pts['x'].astype(float) ** 2 + pts['y'] ** 2 + pts['z'] ** 2)
     assert r.max() <= 20.1
+
+
+def test_emulators_reject_bad_truth_and_keep_working(hardware):
+    """A NaN truth pose (as a broken simulator might send) is logged by name and ignored."""
+    nodes, c = hardware
+    pub = c.publisher('/sim/parent/true_pose', PoseStamped, qos.POSE)
+    c.wait_subscribers(pub, n=2)
+    bad = PoseStamped()
+    bad.header.frame_id = 'map'
+    bad.pose.position.x = float('nan')
+    bad.pose.orientation.w = 1.0
+    pub.publish(bad)
+    ts, laser = nodes.procs[1], nodes.procs[2]
+    from ros_util import wait_for
+    wait_for(lambda: 'true pose of parent rejected' in ts.log_text()
+             and 'true pose of parent rejected' in laser.log_text(), 15, 'NaN truth logged')
+    assert ts.alive() and laser.alive()
+    assert c.call(Trigger, '/parent/laser/trigger').success
+
+
+def test_coordinator_rejects_bad_poses(tmp_path):
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from cps_msgs_py.pose import pose_to_msg
+    from ros_util import wait_for
+    with ros_domain() as dom:
+        nodes = Nodes(dom, tmp_path)
+        coord = nodes.start('coordinator_node', 'cps_planner.nodes.coordinator_node')
+        c = Client(dom)
+        try:
+            c.subscribe('/cps/state', DiagnosticStatus, qos.STATUS)
+            c.wait_message('/cps/state', 30)
+            pub = c.publisher('/parent/pose', PoseWithCovarianceStamped, qos.POSE)
+            c.wait_subscribers(pub)
+            nan = pose_to_msg(1.0, 2.0, 0.0, 0.0, None, 'map', 1)
+            nan.pose.pose.position.x = float('nan')
+            pub.publish(nan)   # POSE keeps one message: wait for each before the next
+            wait_for(lambda: 'pose of parent rejected' in coord.log_text(), 15, 'NaN logged')
+            pub.publish(pose_to_msg(1.0, 2.0, 0.0, 0.0, None, 'odom', 2))
+            wait_for(lambda: coord.log_text().count('pose of parent rejected') >= 2, 15,
+                     'NaN pose and wrong frame logged')
+            assert coord.alive()
+        finally:
+            c.close()
+            nodes.stop_all(check=True)
