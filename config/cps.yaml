@@ -131,4 +131,4 @@ coordinator_node:
     service_timeout_s: 20.0  # wall seconds to wait for a service or its effect [0.5, 600.0]
     plan_timeout_s: 60.0  # wall seconds to wait for a plan [1.0, 3600.0]
     stay_tol_m: 0.05  # a child target closer than this to the child means: stay [0.0, 5.0]
-    tick_hz: 20.0  # state-machine rate, Hz [1.0, 200.0]
+    tick_hz: 50.0  # state-machine rate, Hz [1.0, 200.0]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from cps_msgs_py.grid import GridMap
-from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, visible_cells
+from cps_planner.core.raycast2d import rays_for_range, visibility_mask
 
 RES_M = 0.1
 SHARED_MAPS = Path(__file__).resolve().parents[2] / 'shared' / 'maps'
@@ -98,25 +98,16 @@ def straight_corridor() -> GridMap:
 
 def reveal(truth: GridMap, xy, range_m: float = 20.0, known: GridMap | None = None) -> GridMap:
     """A partly revealed copy of `truth`: the cells a 2D scanner at `xy` (metres) sees within
-    `range_m` carry their true value, the rest are -1. Seen = free cells whose centre is
-    within the free range of the nearest ray, plus the occupied cell each ray hits (dense
-    rays: 0.25 cell apart at full range). With `known`, the newly seen cells are written
-    over a copy of `known` instead (a second scan added to a map)."""
+    `range_m` carry their true value, the rest are -1. Seen = cells whose centre is within
+    the free range of the nearest ray, plus the occupied cell each ray hits (dense rays: 0.25
+    cell apart at full range; `raycast2d.visibility_mask` with `include_hit`). With `known`,
+    the newly seen cells are written over a copy of `known` instead (a second scan added to
+    a map)."""
     blocked = truth.data >= 65
     u, v = truth.world_to_cell_float(xy[0], xy[1])
-    o = np.array([float(u), float(v)])
     rc = range_m / truth.resolution
-    n = rays_for_range(rc, 0.25)
-    ranges = GridRayCaster(blocked).cast_fans(o[None, :], n, rc)[0]
-    seen = visible_cells(truth.shape, (o[0], o[1]), ranges, rc, include_hit=False).mask(
-        truth.shape)
-    ang = np.arange(n) * (2.0 * np.pi / n)
-    hit = ranges < rc - 1e-6
-    t = ranges[hit] + 1e-3
-    hi = np.floor(o[0] + t * np.cos(ang[hit])).astype(np.int64)
-    hj = np.floor(o[1] + t * np.sin(ang[hit])).astype(np.int64)
-    ok = truth.in_bounds(hi, hj)
-    seen[hj[ok], hi[ok]] = True
+    seen = visibility_mask(blocked, (float(u), float(v)), rc, rays_for_range(rc, 0.25),
+                           include_hit=True)
     base = np.full(truth.shape, -1, np.int8) if known is None else known.data.copy()
     base[seen] = truth.data[seen]
     return truth.copy(base)

@@ -7,10 +7,10 @@ import pytest
 from cps_msgs_py.grid import GridMap
 from cps_planner.core.maps import analyze
 from cps_planner.core import visibility
-from cps_planner.core.raycast2d import GridRayCaster
+from cps_planner.core.raycast2d import GridRayCaster, hit_cells, visible_cells, wall_segments
 from cps_planner.core.visibility import (
-    and_region, capped_clearance, components, line_of_sight, merged_wall_segments,
-    MergedFaceCaster, PlanningError, sight_map, visibility_field, VisibilityParams)
+    and_region, capped_clearance, components, line_of_sight, PlanningError, sight_map,
+    visibility_field, VisibilityParams)
 import planning_maps as pm
 
 
@@ -134,10 +134,12 @@ def test_merged_faces_cast_like_the_shared_caster():
     # cells touch diagonally (there either answer is right)
     o = np.argwhere(~blocked)[rng.integers(0, 1000, 6)][:, ::-1] + rng.uniform(0.2, 0.8,
                                                                             (6, 2))
-    r1 = GridRayCaster(blocked).cast_fans(o, 720, 60.0)
-    r2 = MergedFaceCaster(blocked).cast_fans(o, 720, 60.0)
+    r1 = GridRayCaster(blocked, merge_faces=False).cast_fans(o, 720, 60.0)
+    r2 = GridRayCaster(blocked).cast_fans(o, 720, 60.0)
     assert np.abs(r1 - r2).max() < 1e-3
-    assert MergedFaceCaster(blocked).n_triangles < 0.8 * 2 * (
+    n_unit = (blocked[:, 1:] != blocked[:, :-1]).sum() + (blocked[1:] != blocked[:-1]).sum()
+    assert GridRayCaster(blocked, merge_faces=False).n_triangles > 2 * n_unit
+    assert GridRayCaster(blocked).n_triangles < 0.8 * 2 * (
         (blocked[:, 1:] != blocked[:, :-1]).sum() + (blocked[1:] != blocked[:-1]).sum())
 
 
@@ -183,7 +185,7 @@ def test_bad_points_name_the_field(field_analysis):
 def test_merged_segments_cover_every_unit_wall_edge():
     rng = np.random.default_rng(5)
     blocked = rng.random((60, 90)) < 0.2
-    seg = merged_wall_segments(blocked)
+    seg = wall_segments(blocked)
     b = np.pad(blocked, 1, constant_values=True)
     n_unit = (b[1:-1, :-1] != b[1:-1, 1:]).sum() + (b[:-1, 1:-1] != b[1:, 1:-1]).sum()
     length = np.abs(seg[:, 2] - seg[:, 0]).sum() + np.abs(seg[:, 3] - seg[:, 1]).sum()
@@ -200,3 +202,28 @@ def test_windowed_sight_gives_the_same_region(monkeypatch):
     win = and_region(b, (7.0, 10.0), (14.0, 10.0), vis)
     assert sight_map(b, vis, win.window).window != sight_map(b, vis).window
     assert np.array_equal(whole.mask, win.mask)
+
+
+def test_visible_cells_include_the_cell_each_ray_hits_at_any_slant():
+    rng = np.random.default_rng(7)
+    blocked = rng.random((90, 110)) < 0.05
+    blocked[20:70, 80] = True                      # a long wall, met at many slants
+    o = (30.37, 44.61)
+    blocked[44, 30] = False
+    n, rc = 1500, 70.0
+    r = GridRayCaster(blocked).cast_fans([o], n, rc)[0]
+    seen = visible_cells(blocked.shape, o, r, rc, include_hit=True).mask(blocked.shape)
+    centres = visible_cells(blocked.shape, o, r, rc, include_hit=False).mask(blocked.shape)
+    hj, hi = hit_cells(blocked.shape, o, r, rc)
+    assert hj.size > 0.5 * n and blocked[hj, hi].all()   # every hit cell is a wall cell
+    assert seen[hj, hi].all()
+    hit = np.zeros_like(seen)
+    hit[hj, hi] = True
+    assert np.array_equal(seen, centres | hit)
+    assert not (centres & blocked).any()
+    # a lone long wall met at slants up to 45 degrees: each of its 50 cells is seen
+    wall = np.zeros((90, 110), bool)
+    wall[20:70, 80] = True
+    r = GridRayCaster(wall).cast_fans([o], n, rc)[0]
+    seen = visible_cells(wall.shape, o, r, rc, include_hit=True).mask(wall.shape)
+    assert seen[20:70, 80].all() and (seen & wall).sum() == 50

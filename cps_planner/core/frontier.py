@@ -22,7 +22,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from cps_planner.core.maps import dilate_box, MapAnalysis
+from cps_planner.core.maps import dilate_box, MapAnalysis, unique_ints
 
 _EIGHT = np.ones((3, 3), dtype=bool)
 _POOL = []  # lazily created threadpoolctl controller
@@ -146,7 +146,7 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     s_ij, idx = s_ij[ok][:p.n_samples], idx[ok][:p.n_samples]
     if s_ij.shape[0] == 0:
         return result()
-    frag = np.unique(labels[bj[idx], bi[idx]])
+    frag = unique_ints(labels[bj[idx], bi[idx]])
     used = float(length[frag].sum())
     k = max(frag.size, int(round(used / p.cluster_length_m)))
     k = int(min(max(k, 1), p.k_max, s_ij.shape[0]))

@@ -3,11 +3,10 @@
 S counts the cells within the scanner's range that are visible from a candidate and unknown
 now, under the paper's assumption that nothing but the obstacles measured so far exists
 (unknown is see-through; known occupied cells and the grid's edge block). Visibility: fans of
-rays cast with Open3D's RaycastingScene against the wall faces of the occupied cells, as the
-shared `raycast2d.GridRayCaster` does, but with collinear faces merged (`merged_wall_faces`:
-same ranges, ~3x cheaper scene); a cell is visible when its centre lies within the free range
-of the ray nearest in angle (the convention of `raycast2d.visible_cells` with
-`include_hit=False`).
+rays cast with the shared `raycast2d.GridRayCaster` against the wall faces of the occupied
+cells; a cell is visible when its centre
+lies within the free range of the ray nearest in angle (the convention of
+`raycast2d.visible_cells` with `include_hit=False`).
 
 Counting is vectorised over candidates x cells with one precomputed disc template of
 offsets, distances and ray bins. With `stride` s > 1 the plane around each candidate is tiled
@@ -54,66 +53,6 @@ class GainResult:
     range_cells: float
     stride: int
     window_ij0: tuple[int, int]
-
-
-def merged_wall_faces(blocked: np.ndarray):
-    """Vertices (V, 3) and triangles (T, 3) of the vertical faces between blocked and free
-    cells (grid edge included), like `raycast2d.wall_faces`, but with collinear unit faces
-    merged into one quad per straight run: the same surfaces with ~5x fewer triangles,
-    which makes Open3D's BVH build (paid on the first cast of a new scene) ~3x cheaper."""
-    b = np.pad(np.asarray(blocked, dtype=bool), 1, constant_values=True)
-    quads = []
-    # faces at u = i (between columns i-1 and i), running along v; then faces at v = j
-    for edges, vertical in ((b[1:-1, :-1] != b[1:-1, 1:], True),
-                            (b[:-1, 1:-1] != b[1:, 1:-1], False)):
-        m = np.ascontiguousarray(edges.T) if vertical else edges  # runs along the last axis
-        rows, n = m.shape
-        padded = np.zeros((rows, n + 1), bool)  # a False column ends every line's last run
-        padded[:, :n] = m
-        flat = padded.ravel()
-        starts = np.flatnonzero(flat[1:] & ~flat[:-1]) + 1
-        if flat[0]:
-            starts = np.concatenate([[0], starts])
-        ends = np.flatnonzero(flat[:-1] & ~flat[1:]) + 1  # run [start, end), same line
-        line, a0 = np.divmod(starts, n + 1)
-        a1 = ends - line * (n + 1)
-        if vertical:   # line = u, run along v from a0 to a1
-            quads.append(np.stack([line, a0, line, a1], axis=1))
-        else:          # line = v, run along u
-            quads.append(np.stack([a0, line, a1, line], axis=1))
-    seg = np.concatenate(quads).astype(np.float32)
-    k = seg.shape[0]
-    verts = np.zeros((k, 4, 3), np.float32)
-    verts[:, 0, :2] = seg[:, 0:2]
-    verts[:, 1, :2] = seg[:, 2:4]
-    verts[:, 2, :2] = seg[:, 2:4]
-    verts[:, 3, :2] = seg[:, 0:2]
-    verts[:, 2:, 2] = 1.0
-    base = (np.arange(k, dtype=np.uint32) * 4)[:, None]
-    tris = np.concatenate([base + np.array([0, 1, 2], np.uint32),
-                           base + np.array([0, 2, 3], np.uint32)])
-    return verts.reshape(-1, 3), tris
-
-
-def cast_fans_merged(blocked: np.ndarray, origins_uv, n_rays: int,
-                     max_range_cells: float) -> np.ndarray:
-    """(K, n_rays) free ranges (cells) of full fans from `origins_uv` (not in blocked
-    cells), ray r at angle 2*pi*r/n_rays: `GridRayCaster.cast_fans` on merged faces."""
-    import open3d as o3d  # heavy import, only where ray casting is used
-
-    o = np.atleast_2d(np.asarray(origins_uv, dtype=np.float32))
-    verts, tris = merged_wall_faces(blocked)
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(tris))
-    ang = np.arange(n_rays) * (TWO_PI / n_rays)
-    k = o.shape[0]
-    rays = np.zeros((k, n_rays, 6), np.float32)
-    rays[:, :, 0:2] = o[:, None, :]
-    rays[:, :, 2] = 0.5
-    rays[:, :, 3] = np.cos(ang)[None, :]
-    rays[:, :, 4] = np.sin(ang)[None, :]
-    t = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))['t_hit'].numpy()
-    return np.minimum(t, np.float32(max_range_cells)).reshape(k, n_rays)
 
 
 @lru_cache(maxsize=16)
@@ -166,7 +105,7 @@ def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells
     k = cells.shape[0]
     if k == 0:
         return np.zeros(0), np.zeros((0, n_rays)), n_rays
-    ranges = cast_fans_merged(blocked, cells + 0.5, n_rays, range_cells)
+    ranges = GridRayCaster(blocked).cast_fans(cells + 0.5, n_rays, range_cells)
     dj, di, dist, bins = _template(float(range_cells), int(n_rays), s)
     # block sums over zero margins just wide enough for every disc: no bounds checks
     h, w = np.shape(weight)

@@ -27,9 +27,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-_EIGHT = np.ones((3, 3), bool)
-# forward block offsets (d_row, d_col) in raster order: E, SW, S, SE
-_DIRS = np.array([(0, 1), (1, -1), (1, 0), (1, 1)])
+from cps_planner.core.maps import unique_ints
 
 
 class GeodesicError(ValueError):
@@ -63,8 +61,9 @@ class GeodesicField:
     """Shortest travel distances from one start over a traversable mask.
 
     `mask` (h, w): the fine traversable cells; `ids` (h/f, w/f) node of each block for
-    factor <= 2 (one node per non-empty block) or (h, w) node of each fine cell for
-    factor >= 3; `node_uv` (n, 2): node positions in continuous cell coordinates (u, v);
+    factor <= 2 (one node per non-empty block), for factor >= 3 the node of each full block
+    (-1 for the others), with `part_index` (h/f, w/f) the index of a partly filled block
+    into `part_nodes` (P, f, f), the node of each of its cells; `node_uv` (n, 2): node positions in continuous cell coordinates (u, v);
     `dist_m` (n,): node distances from the start (inf where unreachable); `graph`: the
     symmetric node graph (edge lengths in metres).
     """
@@ -79,6 +78,8 @@ class GeodesicField:
     dist_m: np.ndarray
     graph: sparse.csr_matrix
     rings: int = 1
+    part_index: np.ndarray | None = None
+    part_nodes: np.ndarray | None = None
 
     @property
     def n_nodes(self) -> int:
@@ -92,8 +93,15 @@ class GeodesicField:
         out = np.full(i.shape, -1, np.int64)
         ok = (i >= 0) & (i < w) & (j >= 0) & (j < h)
         ok[ok] = self.mask[j[ok], i[ok]]
-        f = self.factor if self.factor <= 2 else 1
-        out[ok] = self.ids[j[ok] // f, i[ok] // f]
+        f = self.factor
+        bj, bi = j[ok] // f, i[ok] // f
+        out[ok] = self.ids[bj, bi]
+        if self.part_index is not None:
+            p = self.part_index[bj, bi]
+            sel = p >= 0
+            nodes = out[ok]
+            nodes[sel] = self.part_nodes[p[sel], j[ok][sel] % f, i[ok][sel] % f]
+            out[ok] = nodes
         return out
 
     def at(self, i, j) -> np.ndarray:
@@ -139,7 +147,7 @@ def _ring(g: sparse.csr_matrix, node: int, rings: int) -> np.ndarray:
     out = np.array([node], np.int64)
     for _ in range(rings):
         nxt = [g.indices[g.indptr[k]:g.indptr[k + 1]] for k in out]
-        out = np.unique(np.concatenate([out, *nxt]))
+        out = unique_ints(np.concatenate([out, *nxt]))
     return out
 
 
@@ -196,79 +204,112 @@ def _simple_blocks(t: np.ndarray, f: int):
     return ids, uv, g
 
 
-def _labelled_blocks(t: np.ndarray, f: int):
-    """factor >= 3: one node per 8-connected component inside each block. Returns fine ids
-    (h, w) (-1 off the mask), node uv (n, 2) (mean of the component's cell centres) and the
-    deduplicated edge list (a, b)."""
+def _block_counts(t: np.ndarray, f: int) -> np.ndarray:
+    """(hb, wb) number of True cells of `t` in each f x f block (blocks past the edge padded
+    with False): two reductions along contiguous axes, no temporary of the grid's size."""
     h, w = t.shape
     hb, wb = -(-h // f), -(-w // f)
-    # blocks laid out with one empty separator row/column between them: a plain 2-D
-    # 8-connected labelling then never joins cells of two blocks
-    sep = np.zeros((hb, f + 1, wb, f + 1), bool)
-    pad = np.zeros((hb * f, wb * f), bool)
-    pad[:h, :w] = t
-    sep[:, :f, :, :f] = pad.reshape(hb, f, wb, f)
-    lab, n = ndimage.label(sep.reshape(hb * (f + 1), wb * (f + 1)), structure=_EIGHT)
-    lab = lab.reshape(hb, f + 1, wb, f + 1)[:, :f, :, :f].reshape(hb * f, wb * f)[:h, :w]
-    flat = np.flatnonzero(lab)
-    jj, ii = np.divmod(flat, w)
-    raw = lab.ravel()[flat] - 1
-    # renumber block-major so that the nodes of one block are consecutive
-    blk_of_raw = np.zeros(n, np.int64)
-    blk_of_raw[raw] = (jj // f) * wb + (ii // f)
-    order = np.argsort(blk_of_raw, kind='stable')
-    new_of_raw = np.empty(n, np.int64)
-    new_of_raw[order] = np.arange(n)
-    node_block = blk_of_raw[order]
-    nid = new_of_raw[raw]
-    nd = np.full(h * w, -1, np.int64)
-    nd[flat] = nid
-    nd = nd.reshape(h, w)
-    cnt = np.bincount(nid, minlength=n).astype(float)
-    uv = np.stack([np.bincount(nid, ii + 0.5, n) / cnt, np.bincount(nid, jj + 0.5, n) / cnt],
-                  axis=1)
-    starts = np.flatnonzero(np.r_[True, node_block[1:] != node_block[:-1]])
-    first = np.full(hb * wb, -1, np.int64)
-    first[node_block[starts]] = starts
-    maxc = int(np.bincount(node_block).max())
-    # 8-neighbouring fine pairs across block boundaries (E, S, SE, SW); along a boundary
-    # line consecutive pairs mostly repeat, so only pairs that differ from their
-    # predecessor on the line are kept (the slot table below removes the rest)
-    s_ = f - 1
-    nd32 = nd.astype(np.int32)
-    views = [(nd32[:, s_:w - 1:f], nd32[:, f::f], 0), (nd32[s_:h - 1:f, :], nd32[f::f, :], 1),
-             (nd32[s_:h - 1:f, :w - 1], nd32[f::f, 1:], 1),
-             (nd32[s_:h - 1:f, 1:], nd32[f::f, :w - 1], 1),
-             (nd32[:h - 1, s_:w - 1:f], nd32[1:, f::f], 0),
-             (nd32[:h - 1, f::f], nd32[1:, s_:w - 1:f], 0)]
-    lo_l, hi_l = [], []
-    for va, vb, axis in views:
-        m = (va >= 0) & (vb >= 0)
-        if axis == 0 and va.shape[0] > 1:
-            m[1:] &= (va[1:] != va[:-1]) | (vb[1:] != vb[:-1])
-        elif axis == 1 and va.shape[1] > 1:
-            m[:, 1:] &= (va[:, 1:] != va[:, :-1]) | (vb[:, 1:] != vb[:, :-1])
-        va, vb = va[m].astype(np.int64), vb[m].astype(np.int64)
-        lo_l.append(np.minimum(va, vb))
-        hi_l.append(np.maximum(va, vb))
-    lo, hi = np.concatenate(lo_l), np.concatenate(hi_l)
-    # dedupe through a dense slot table (block, direction, component, component)
-    ba, bb = node_block[lo], node_block[hi]
-    drow, dcol = bb // wb - ba // wb, bb % wb - ba % wb
-    d = np.zeros(lo.shape, np.int64)
-    for k, (dr, dc) in enumerate(_DIRS):
-        d[(drow == dr) & (dcol == dc)] = k
-    key = ((ba * 4 + d) * maxc + (lo - first[ba])) * maxc + (hi - first[bb])
-    slot = np.zeros(hb * wb * 4 * maxc * maxc, bool)
-    slot[key] = True
-    key = np.flatnonzero(slot)
-    cb = key % maxc
-    key //= maxc
-    ca = key % maxc
-    key //= maxc
-    d, ba = key % 4, key // 4
-    bb = ba + _DIRS[d, 0] * wb + _DIRS[d, 1]
-    return nd, uv, first[ba] + ca, first[bb] + cb
+    if (hb * f, wb * f) != (h, w):
+        p = np.zeros((hb * f, wb * f), bool)
+        p[:h, :w] = t
+        t = p
+    rows = t.reshape(hb, f, wb * f).view(np.uint8).sum(axis=1, dtype=np.uint16)
+    return rows.reshape(hb, wb, f).sum(axis=2, dtype=np.int32)
+
+
+def _labelled_blocks(t: np.ndarray, f: int):
+    """factor >= 3: one node per 8-connected component of the cells inside each f x f block.
+
+    A block whose cells are all True is one node at its centre (most blocks, no labelling);
+    only the partly filled blocks (along walls: their number follows the border, not the
+    area) are labelled, all at once as a stack of f x f images. Nodes: the full blocks in
+    raster order, then the partial blocks' components, each at the mean of its cells.
+    Edges join two components when some pair of their cells are 8-neighbours across a block
+    boundary: per cell pair only on boundaries with a partial block, one edge per pair of
+    full blocks. Returns (block_node (hb, wb): node of a full block, else -1;
+    part_index (hb, wb): index into `part_nodes`, else -1; part_nodes (P, f, f): node of
+    each cell of a partial block, -1 off the mask; node uv (n, 2); edges a, b)."""
+    h, w = t.shape
+    hb, wb = -(-h // f), -(-w // f)
+    cnt = _block_counts(t, f)
+    full = cnt == f * f
+    part = (cnt > 0) & ~full
+    fj, fi = np.nonzero(full)
+    n_full = fj.size
+    block_node = np.full((hb, wb), -1, np.int64)
+    block_node[fj, fi] = np.arange(n_full)
+    pj, pi = np.nonzero(part)
+    part_index = np.full((hb, wb), -1, np.int64)
+    part_index[pj, pi] = np.arange(pj.size)
+    # the partial blocks' cells as a (P, f, f) stack, labelled plane by plane
+    if (hb * f, wb * f) != (h, w):
+        tp = np.zeros((hb * f, wb * f), bool)
+        tp[:h, :w] = t
+    else:
+        tp = t
+    stack = tp.reshape(hb, f, wb, f)[pj, :, pi, :]
+    planar = np.zeros((3, 3, 3), bool)
+    planar[1] = True
+    lab, n_part = ndimage.label(stack, structure=planar)
+    part_nodes = np.where(lab > 0, lab.astype(np.int64) + (n_full - 1), -1)
+    n = n_full + n_part
+    uv = np.empty((n, 2))
+    uv[:n_full, 0] = (fi + 0.5) * f
+    uv[:n_full, 1] = (fj + 0.5) * f
+    if n_part:
+        kk, yy, xx = np.nonzero(lab)
+        ll = lab[kk, yy, xx] - 1
+        c = np.bincount(ll, minlength=n_part).astype(float)
+        uv[n_full:, 0] = np.bincount(ll, pi[kk] * f + xx + 0.5, n_part) / c
+        uv[n_full:, 1] = np.bincount(ll, pj[kk] * f + yy + 0.5, n_part) / c
+    def side(bj, bi, which):
+        """(Q, f) nodes of the cells on one side of blocks (bj, bi) (-1 off the mask)."""
+        out = np.repeat(block_node[bj, bi][:, None], f, axis=1)
+        p = part_index[bj, bi]
+        sel = np.flatnonzero(p >= 0)
+        pn = part_nodes[p[sel]]
+        out[sel] = {'top': pn[:, 0, :], 'bottom': pn[:, -1, :], 'left': pn[:, :, 0],
+                    'right': pn[:, :, -1]}[which]
+        return out
+
+    def corner(bj, bi, y, x):
+        """(Q,) node of cell (y, x) of blocks (bj, bi)."""
+        out = block_node[bj, bi]
+        p = part_index[bj, bi]
+        sel = np.flatnonzero(p >= 0)
+        out[sel] = part_nodes[p[sel], y, x]
+        return out
+
+    nonempty = full | part
+    pa, pb = [], []
+    k = np.arange(f)
+    # side neighbours, east then south: one edge per pair of full blocks, cell pairs where
+    # a partial block takes part
+    for mine, theirs, dj, di in (('right', 'left', 0, 1), ('bottom', 'top', 1, 0)):
+        a_full, b_full = full[:hb - dj, :wb - di], full[dj:, di:]
+        a_ne, b_ne = nonempty[:hb - dj, :wb - di], nonempty[dj:, di:]
+        both = a_full & b_full
+        pa.append(block_node[:hb - dj, :wb - di][both])
+        pb.append(block_node[dj:, di:][both])
+        qj, qi = np.nonzero(a_ne & b_ne & ~both)
+        a = side(qj, qi, mine)
+        b = side(qj + dj, qi + di, theirs)
+        for da in (-1, 0, 1):              # cell k of one side and k + da of the other
+            ka = k[max(0, -da):f - max(0, da)]
+            pa.append(a[:, ka].ravel())
+            pb.append(b[:, ka + da].ravel())
+    # diagonal neighbours: the corner cells (south-east, south-west)
+    for di, ya, xa, yb, xb in ((1, f - 1, f - 1, 0, 0), (-1, f - 1, 0, 0, f - 1)):
+        lo, hi = max(0, -di), wb - max(0, di)
+        qj, qi = np.nonzero(nonempty[:-1, lo:hi] & nonempty[1:, lo + di:hi + di])
+        qi = qi + lo
+        pa.append(corner(qj, qi, ya, xa))
+        pb.append(corner(qj + 1, qi + di, yb, xb))
+    a, b = np.concatenate(pa), np.concatenate(pb)
+    ok = (a >= 0) & (b >= 0)
+    a, b = a[ok], b[ok]
+    key = unique_ints(np.minimum(a, b) * n + np.maximum(a, b))
+    return block_node, part_index, part_nodes, uv, key // n, key % n
 
 
 def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int = 2,
@@ -293,13 +334,16 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
     if not (0 <= si < w and 0 <= sj < h) or not t[sj, si]:
         raise GeodesicError('start_ij', (si, sj), 'must be a traversable cell of the mask')
     f = int(factor)
+    part_index = part_nodes = None
     if f <= 2:
         ids, uv, g0 = _simple_blocks(t, f)
         g0.data *= resolution_m
         sn = int(ids[sj // f, si // f])
     else:
-        ids, uv, ua, ub = _labelled_blocks(t, f)
-        sn = int(ids[sj, si])
+        ids, part_index, part_nodes, uv, ua, ub = _labelled_blocks(t, f)
+        sn = int(ids[sj // f, si // f])
+        if sn < 0:
+            sn = int(part_nodes[part_index[sj // f, si // f], sj % f, si % f])
     n = uv.shape[0]
 
     def weight(a, b):  # csgraph drops explicit zeros: keep every edge strictly positive
@@ -323,4 +367,4 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
     return GeodesicField(factor=f, resolution_m=float(resolution_m), metric=metric,
                          start_uv=(si + 0.5, sj + 0.5), mask=t,
                          ids=ids.astype(np.int32), node_uv=uv, dist_m=dist, graph=g0,
-                         rings=int(rings))
+                         rings=int(rings), part_index=part_index, part_nodes=part_nodes)

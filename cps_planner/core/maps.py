@@ -57,6 +57,18 @@ class CropBox:
         return (self.i0, self.j0) == (0, 0) and self.shape == tuple(self.source_shape)
 
 
+def unique_ints(a) -> np.ndarray:
+    """Sorted unique values of an integer array (flattened): `np.unique(a)` by sorting, which
+    numpy 2.4's hash-table default is 10-25x slower than for arrays of 10^4-10^6 values."""
+    k = np.sort(np.asarray(a).ravel())
+    if k.size < 2:
+        return k
+    keep = np.empty(k.size, bool)
+    keep[0] = True
+    np.not_equal(k[1:], k[:-1], out=keep[1:])
+    return k[keep]
+
+
 def known_box(grid: GridMap, margin_cells: int = CROP_MARGIN_CELLS) -> CropBox:
     """Bounding box of the known (>= 0) cells of `grid`, grown by `margin_cells` and clipped
     to the grid. An all-unknown grid gives an empty box at (0, 0)."""

@@ -37,10 +37,11 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import Delaunay, QhullError
 
-from cps_planner.core.maps import MapAnalysis
+from cps_planner.core.maps import MapAnalysis, unique_ints
+from cps_planner.core.raycast2d import GridRayCaster
 from cps_planner.core.visibility import (
-    cached_for, capped_clearance, check_xy, components, known_window, MergedFaceCaster,
-    ms_since, PlanningError, snap_window, window_around, window_contains, windowed)
+    cached_for, capped_clearance, check_xy, components, known_window, ms_since,
+    PlanningError, snap_window, window_around, window_contains, windowed)
 
 
 class PathError(PlanningError):
@@ -268,7 +269,7 @@ class SafePathPlanner:
         h, w = self.analysis.traversable.shape
         if ((cells < 0) | (cells >= [w, h])).any():
             return 0.0
-        flat = np.unique(cells[:, 1] * w + cells[:, 0])
+        flat = unique_ints(cells[:, 1] * w + cells[:, 0])
         return float(capped_clearance(self.analysis, flat // w, flat % w,
                                       self.params.clearance_report_cap_m).min())
 
@@ -351,7 +352,7 @@ class SafePathPlanner:
         e = vid[e]
         e = np.sort(e[e[:, 0] != e[:, 1]], axis=1)
         big = int(e.max()) + 1 if e.size else 1
-        ek = np.unique(e[:, 0] * big + e[:, 1])
+        ek = unique_ints(e[:, 0] * big + e[:, 1])
         e = np.stack([ek // big, ek % big], axis=1)
         used, inv = np.unique(e.ravel(), return_inverse=True)
         e = inv.reshape(-1, 2)
@@ -647,6 +648,6 @@ def move_caster(analysis: MapAnalysis, need=None) -> tuple:
 
     def build(win):
         j0, j1, i0, i1 = win
-        return (MergedFaceCaster(~analysis.traversable[j0:j1, i0:i1]),
+        return (GridRayCaster(~analysis.traversable[j0:j1, i0:i1]),
                 np.array([i0, j0], dtype=float), win)
     return windowed(analysis, 'move', need, bound, build)

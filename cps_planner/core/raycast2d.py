@@ -1,11 +1,18 @@
-"""2D ray casting on a grid, vectorised over origins x rays x steps.
+"""2D ray casting on a grid, vectorised over origins x rays.
 
 One mechanism serves every "what can be seen from here" question of the project: the
 expected new area S (unknown treated as free), robot-to-robot line of sight and the AND region
-(unknown blocking), and the mapper's free-space carving. A polar sweep: from each origin, `n_rays`
-rays at equal angles are cast with Open3D's RaycastingScene against the vertical faces between
-blocked and free cells (the grid edge is a wall), capped at the range limit; a cell is then visible when its centre lies no farther than the free range of the ray
-whose angle is nearest to it.
+(unknown blocking), exact segment checks through traversable space, and the mapper's
+free-space carving. A polar sweep: from each origin, `n_rays` rays at equal angles are cast
+with Open3D's RaycastingScene against the vertical faces between blocked and free cells (the
+grid edge is a wall), capped at the range limit; a cell is then visible when its centre lies
+no farther than the free range of the ray whose angle is nearest to it.
+
+The faces are merged: every straight run of collinear unit cell edges becomes one quad
+(`wall_segments`), the same surfaces with 2-8x fewer triangles, so the scene's BVH (built on
+the first cast, the largest part of a single planning query) is that much cheaper; the
+ranges equal the unit-face scene's to float precision (`merge_faces=False` keeps one quad
+per cell edge, for comparison).
 
 Coordinates are continuous cell coordinates (u, v) = (column, row) with cell (i, j) spanning
 [i, i+1) x [j, j+1); ranges are in cells unless a name says `_m`. No rclpy.
@@ -17,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 TWO_PI = 2.0 * np.pi
+HIT_STEP_CELLS = 1e-3   # a ray's hit cell: the cell just beyond its free range
 
 
 def rays_for_range(max_range_cells: float, spacing_cells: float = 0.7) -> int:
@@ -24,38 +32,71 @@ def rays_for_range(max_range_cells: float, spacing_cells: float = 0.7) -> int:
     return int(max(16, np.ceil(TWO_PI * max_range_cells / spacing_cells)))
 
 
-def wall_faces(blocked: np.ndarray):
-    """Vertices (V, 3) and triangles (T, 3) of the vertical faces between blocked and free cells
-    of `blocked`, in cell units, z in [0, 1]. The grid's outer edge is a wall too."""
+def _runs(m: np.ndarray):
+    """(line, start, end) of the runs of True along the last axis of the 2-D `m` (end
+    exclusive): from the flat indices where a padded row switches on and off."""
+    rows, n = m.shape
+    p = np.zeros((rows, n + 2), dtype=np.int8)
+    p[:, 1:-1] = m
+    d = np.diff(p, axis=1).ravel()           # row r, column c at r * (n + 1) + c
+    st = np.flatnonzero(d == 1)
+    en = np.flatnonzero(d == -1)
+    return st // (n + 1), st % (n + 1), en % (n + 1)
+
+
+def wall_segments(blocked: np.ndarray, merge: bool = True) -> np.ndarray:
+    """(S, 4) float32 segments (u0, v0, u1, v1) of the boundary between blocked and free
+    cells of `blocked` (the grid edge is a wall): one per straight run of collinear unit
+    edges, or with `merge=False` one per unit edge. Axis-aligned, in cell units."""
     b = np.pad(np.asarray(blocked, dtype=bool), 1, constant_values=True)
-    # faces across columns: between b[:, i] and b[:, i+1] -> at u = i (in unpadded coords)
-    vj, vi = np.nonzero(b[1:-1, :-1] != b[1:-1, 1:])          # vertical edges x = vi
-    hj, hi = np.nonzero(b[:-1, 1:-1] != b[1:, 1:-1])          # horizontal edges y = hj
-    # segment endpoints (u0, v0) -> (u1, v1)
-    seg = np.concatenate([
-        np.stack([vi, vj, vi, vj + 1], axis=1),
-        np.stack([hi, hj, hi + 1, hj], axis=1)]).astype(np.float32)
+    ve = b[1:-1, :-1] != b[1:-1, 1:]     # (h, w+1): edge at u = i, rows v .. v+1
+    he = b[:-1, 1:-1] != b[1:, 1:-1]     # (h+1, w): edge at v = j, columns u .. u+1
+    if merge:
+        vu, vs, vend = _runs(np.ascontiguousarray(ve.T))    # runs along v on line u
+        hv, hs, hend = _runs(he)                             # runs along u on line v
+    else:
+        vs, vu = np.nonzero(ve)
+        vend = vs + 1
+        hv, hs = np.nonzero(he)
+        hend = hs + 1
+    return np.concatenate([np.stack([vu, vs, vu, vend], axis=1),
+                           np.stack([hs, hv, hend, hv], axis=1)]).astype(np.float32)
+
+
+def wall_faces(blocked: np.ndarray, merge: bool = True):
+    """Vertices (V, 3) float32 and triangles (T, 3) uint32 of the vertical faces (z in
+    [0, 1], cell units) over `wall_segments(blocked, merge)`: two triangles per segment."""
+    seg = wall_segments(blocked, merge)
     n = seg.shape[0]
-    verts = np.empty((n, 4, 3), dtype=np.float32)
-    verts[:, 0] = np.stack([seg[:, 0], seg[:, 1], np.zeros(n, np.float32)], axis=1)
-    verts[:, 1] = np.stack([seg[:, 2], seg[:, 3], np.zeros(n, np.float32)], axis=1)
-    verts[:, 2] = np.stack([seg[:, 2], seg[:, 3], np.ones(n, np.float32)], axis=1)
-    verts[:, 3] = np.stack([seg[:, 0], seg[:, 1], np.ones(n, np.float32)], axis=1)
+    verts = np.zeros((n, 4, 3), dtype=np.float32)
+    verts[:, 0, :2] = seg[:, 0:2]
+    verts[:, 1, :2] = seg[:, 2:4]
+    verts[:, 2, :2] = seg[:, 2:4]
+    verts[:, 3, :2] = seg[:, 0:2]
+    verts[:, 2:, 2] = 1.0
     base = (np.arange(n, dtype=np.uint32) * 4)[:, None]
     tris = np.concatenate([base + np.array([0, 1, 2], np.uint32),
                            base + np.array([0, 2, 3], np.uint32)])
     return verts.reshape(-1, 3), tris
 
 
+def fan_directions(n_rays: int) -> np.ndarray:
+    """(n_rays, 2) unit directions, ray r at angle 2*pi*r/n_rays (counter-clockwise from +u)."""
+    ang = np.arange(n_rays) * (TWO_PI / n_rays)
+    return np.stack([np.cos(ang), np.sin(ang)], axis=1)
+
+
 class GridRayCaster:
     """Open3D `RaycastingScene` over the wall faces of a blocked-cell mask: one scene per mask,
-    any number of casts. Rays run in the plane z = 0.5 (cell units)."""
+    any number of casts. Rays run in the plane z = 0.5 (cell units). `merge_faces` (default)
+    merges collinear faces (same ranges, fewer triangles); `n_triangles` says how many."""
 
-    def __init__(self, blocked: np.ndarray):
+    def __init__(self, blocked: np.ndarray, merge_faces: bool = True):
         import open3d as o3d  # heavy import, only where ray casting is used
 
         self.blocked = np.asarray(blocked, dtype=bool)
-        verts, tris = wall_faces(self.blocked)
+        verts, tris = wall_faces(self.blocked, merge_faces)
+        self.n_triangles = int(tris.shape[0])
         self._scene = o3d.t.geometry.RaycastingScene()
         if tris.shape[0]:
             self._scene.add_triangles(o3d.core.Tensor(verts), o3d.core.Tensor(tris))
@@ -72,7 +113,15 @@ class GridRayCaster:
         rays[:, 2] = 0.5
         rays[:, 3:5] = d
         rays[:, 5] = 0.0
-        t = self._scene.cast_rays(self._o3d.core.Tensor(rays))['t_hit'].numpy()
+        return self._finish(self._cast(rays), o, max_range_cells)
+
+    def _cast(self, rays: np.ndarray) -> np.ndarray:
+        if rays.shape[0] == 0:
+            return np.zeros(0, np.float32)
+        return self._scene.cast_rays(self._o3d.core.Tensor(rays))['t_hit'].numpy()
+
+    def _finish(self, t, o, max_range_cells):
+        """Cap at the range and zero the rays of origins in blocked cells or off the grid."""
         t = np.minimum(t, np.float32(max_range_cells)).astype(float)
         h, w = self.blocked.shape
         iu = np.floor(o[:, 0]).astype(np.int64)
@@ -80,16 +129,22 @@ class GridRayCaster:
         inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
         bad = ~inside
         bad[inside] = self.blocked[iv[inside], iu[inside]]
-        t[bad] = 0.0
+        if t.shape[0] == o.shape[0]:
+            t[bad] = 0.0
+        else:                                  # fans: (K * n) rays of K origins
+            t.reshape(o.shape[0], -1)[bad] = 0.0
         return t
 
     def cast_fans(self, origins_uv, n_rays: int, max_range_cells: float) -> np.ndarray:
         """(K, n_rays) free ranges of full 360-degree fans; ray r at angle 2*pi*r/n_rays."""
-        o = np.atleast_2d(np.asarray(origins_uv, dtype=float))
-        ang = np.arange(n_rays) * (TWO_PI / n_rays)
-        dirs = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        o = np.asarray(origins_uv, dtype=np.float32).reshape(-1, 2)
+        d = fan_directions(n_rays).astype(np.float32)
         k = o.shape[0]
-        t = self.cast(np.repeat(o, n_rays, axis=0), np.tile(dirs, (k, 1)), max_range_cells)
+        rays = np.zeros((k, n_rays, 6), np.float32)
+        rays[:, :, 0:2] = o[:, None, :]
+        rays[:, :, 2] = 0.5
+        rays[:, :, 3:5] = d[None]
+        t = self._finish(self._cast(rays.reshape(-1, 6)), o, max_range_cells)
         return t.reshape(k, n_rays)
 
     def segments_clear(self, a_uv, b_uv) -> np.ndarray:
@@ -137,11 +192,25 @@ def _window(shape, origin_uv, radius):
     return i0, i1, j0, j1
 
 
+def hit_cells(shape, origin_uv, ranges: np.ndarray, max_range_cells: float):
+    """(rows, cols) of the cell each ray of one fan stops in: the cell a hair beyond its free
+    range, for the rays stopped before `max_range_cells` (inside the grid only)."""
+    n_rays = ranges.shape[0]
+    d = fan_directions(n_rays)
+    hit = np.flatnonzero(np.asarray(ranges) < max_range_cells - 1e-6)
+    t = np.asarray(ranges, dtype=float)[hit] + HIT_STEP_CELLS
+    hi = np.floor(origin_uv[0] + t * d[hit, 0]).astype(np.int64)
+    hj = np.floor(origin_uv[1] + t * d[hit, 1]).astype(np.int64)
+    ok = (hi >= 0) & (hi < shape[1]) & (hj >= 0) & (hj < shape[0])
+    return hj[ok], hi[ok]
+
+
 def visible_cells(shape, origin_uv, ranges: np.ndarray, max_range_cells: float,
                   include_hit: bool = True) -> VisibleCells:
     """Cells whose centres are visible from `origin_uv` given one origin's `ranges` (n_rays,)
-    from `cast_rays`. With `include_hit`, the blocked cell that stops a ray counts as seen
-    (half a cell of slack), as a wall face seen by a scanner does."""
+    from `cast_rays` (ray r at angle 2*pi*r/n_rays), each once. With `include_hit`, also the
+    blocked cell each ray stops in (`hit_cells`), as a scanner sees a wall face, also when
+    the ray meets it at a slant."""
     n_rays = ranges.shape[0]
     i0, i1, j0, j1 = _window(shape, origin_uv, max_range_cells)
     jj, ii = np.mgrid[j0:j1, i0:i1]
@@ -149,18 +218,28 @@ def visible_cells(shape, origin_uv, ranges: np.ndarray, max_range_cells: float,
     dv = jj + 0.5 - origin_uv[1]
     dist = np.hypot(du, dv)
     bins = np.rint(np.arctan2(dv, du) * (n_rays / TWO_PI)).astype(np.int64) % n_rays
-    limit = ranges[bins] + (0.501 if include_hit else 0.0)
-    ok = (dist <= limit) & (dist <= max_range_cells)
+    ok = (dist <= ranges[bins]) & (dist <= max_range_cells)
+    if include_hit:
+        hj, hi = hit_cells(shape, origin_uv, ranges, max_range_cells)
+        ok[hj - j0, hi - i0] = True
     return VisibleCells(rows=jj[ok], cols=ii[ok], dist_cells=dist[ok])
 
 
 def visibility_mask(blocked: np.ndarray, origin_uv, max_range_cells: float,
                     n_rays: int | None = None, include_hit: bool = True) -> np.ndarray:
-    """Boolean (h, w) mask of cells visible from one origin (convenience wrapper)."""
+    """Boolean (h, w) mask of cells visible from one origin: `visible_cells` of a fan cast on
+    the window of `blocked` within range of the origin (the same ranges as on the whole
+    mask: the window's edge lies beyond the range)."""
+    blocked = np.asarray(blocked, dtype=bool)
     n_rays = n_rays or rays_for_range(max_range_cells)
-    r = cast_rays(blocked, [origin_uv], n_rays, max_range_cells)[0]
-    return visible_cells(blocked.shape, origin_uv, r, max_range_cells, include_hit).mask(
-        blocked.shape)
+    i0, i1, j0, j1 = _window(blocked.shape, origin_uv, max_range_cells + 2)
+    o = (float(origin_uv[0]) - i0, float(origin_uv[1]) - j0)
+    sub = blocked[j0:j1, i0:i1]
+    r = GridRayCaster(sub).cast_fans([o], n_rays, max_range_cells)[0]
+    out = np.zeros(blocked.shape, dtype=bool)
+    out[j0:j1, i0:i1] = visible_cells(sub.shape, o, r, max_range_cells, include_hit).mask(
+        sub.shape)
+    return out
 
 
 def segment_clear(blocked: np.ndarray, a_uv, b_uv) -> np.ndarray:

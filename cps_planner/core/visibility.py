@@ -7,11 +7,10 @@ known free cells with clearance >= robot radius, visible from both P and T, with
 station's working distance [min_range_m, max_range_m] of both, and reachable by a child
 through traversable space.
 
-Sight is cast on the current map with the shared Open3D grid ray caster (`raycast2d`, here
-with collinear wall edges merged into one quad each: same ranges, fewer triangles, a faster
-BVH build): unknown cells block sight by default (an unseen wall may be there). All work is
-cropped to the bounding box of the known area (outside it every cell is unknown, hence
-blocking) and, on maps above WHOLE_BELOW_CELLS, to the window the query needs (both stations'
+Sight is cast on the current map with the shared Open3D grid ray caster
+(`raycast2d.GridRayCaster`): unknown cells block sight by default (an unseen wall may be
+there). All work is cropped to the bounding box of the known area (outside it every cell is
+unknown, hence blocking) and, on maps above WHOLE_BELOW_CELLS, to the window the query needs (both stations'
 discs of radius max_range_m); casters and fans are cached per map analysis and window.
 Cells count as visible when their centre lies within the free range of both fan rays that
 bracket its bearing (conservative next to corners); chosen robot positions are re-checked
@@ -97,66 +96,6 @@ class VisibilityParams:
                                 f'must be > min_range_m = {self.min_range_m}')
         if self.ray_spacing_cells <= 0:
             raise PlanningError('ray_spacing_cells', self.ray_spacing_cells, 'must be > 0')
-
-
-# -- a caster over merged wall faces ---------------------------------------------------------
-def _runs_down(m: np.ndarray):
-    """(column, start row, end row) of the vertical runs of True in `m` (end exclusive)."""
-    r, s, e = _runs_across(np.ascontiguousarray(m.T))
-    return r, s, e
-
-
-def _runs_across(m: np.ndarray):
-    """(row, start column, end column) of the horizontal runs of True in `m` (end
-    exclusive), from the flat indices of run starts and ends in row-major order."""
-    w = m.shape[1]
-    p = np.zeros((m.shape[0], w + 1), dtype=np.int8)
-    p[:, 1:] = m
-    d = np.diff(p, axis=1, append=np.zeros((m.shape[0], 1), np.int8)).ravel()
-    st = np.flatnonzero(d == 1)        # start at column c (index r*(w+1) + c)
-    en = np.flatnonzero(d == -1)       # end (exclusive) at column c
-    return st // (w + 1), st % (w + 1), en % (w + 1)
-
-
-def merged_wall_segments(blocked: np.ndarray) -> np.ndarray:
-    """(S, 4) segments (u0, v0, u1, v1) of the boundary between blocked and free cells of
-    `blocked` (the grid edge is a wall), with collinear unit edges merged into runs."""
-    b = np.pad(np.asarray(blocked, dtype=bool), 1, constant_values=True)
-    ve = b[1:-1, :-1] != b[1:-1, 1:]     # (h, w+1): edge at u = i between rows v, v+1
-    he = b[:-1, 1:-1] != b[1:, 1:-1]     # (h+1, w): edge at v = j between cols u, u+1
-    vu, vs, ve_ = _runs_down(ve)
-    hv, hs, he_ = _runs_across(he)
-    return np.concatenate([np.stack([vu, vs, vu, ve_], axis=1),
-                           np.stack([hs, hv, he_, hv], axis=1)]).astype(np.float32)
-
-
-class MergedFaceCaster(GridRayCaster):
-    """`GridRayCaster` whose scene holds one quad per straight run of wall edges instead of
-    one per cell edge: the same ranges (to float precision) with 2-8x fewer triangles, hence
-    a faster first cast (the BVH build dominates a single planning cycle)."""
-
-    def __init__(self, blocked: np.ndarray):  # noqa: D107 - intentionally not calling super
-        import open3d as o3d
-
-        self.blocked = np.asarray(blocked, dtype=bool)
-        seg = merged_wall_segments(self.blocked)
-        n = seg.shape[0]
-        verts = np.empty((n, 4, 3), dtype=np.float32)
-        zero = np.zeros(n, np.float32)
-        one = np.ones(n, np.float32)
-        verts[:, 0] = np.stack([seg[:, 0], seg[:, 1], zero], axis=1)
-        verts[:, 1] = np.stack([seg[:, 2], seg[:, 3], zero], axis=1)
-        verts[:, 2] = np.stack([seg[:, 2], seg[:, 3], one], axis=1)
-        verts[:, 3] = np.stack([seg[:, 0], seg[:, 1], one], axis=1)
-        base = (np.arange(n, dtype=np.uint32) * 4)[:, None]
-        tris = np.concatenate([base + np.array([0, 1, 2], np.uint32),
-                               base + np.array([0, 2, 3], np.uint32)])
-        self._scene = o3d.t.geometry.RaycastingScene()
-        if n:
-            self._scene.add_triangles(o3d.core.Tensor(verts.reshape(-1, 3)),
-                                      o3d.core.Tensor(tris))
-        self._o3d = o3d
-        self.n_triangles = int(tris.shape[0])
 
 
 # -- per-analysis caches ---------------------------------------------------------------------
@@ -364,7 +303,7 @@ class SightMap:
     def caster(self) -> GridRayCaster:
         if self._caster is None:
             t0 = time.perf_counter()
-            self._caster = MergedFaceCaster(self.blocked)
+            self._caster = GridRayCaster(self.blocked)
             self.build_ms = ms_since(t0)
         return self._caster
 

@@ -46,7 +46,7 @@ PARAMS = [
     Param('plan_timeout_s', 60.0, 'wall seconds to wait for a plan', (1.0, 3600.0)),
     Param('stay_tol_m', 0.05, 'a child target closer than this to the child means: stay',
           (0.0, 5.0)),
-    Param('tick_hz', 20.0, 'state-machine rate, Hz', (1.0, 200.0)),
+    Param('tick_hz', 50.0, 'state-machine rate, Hz', (1.0, 200.0)),
 ]
 
 
