@@ -3,10 +3,11 @@ import math
 
 import numpy as np
 import pytest
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from cps_msgs_py.grid import GridMap
-from cps_planner.core.frontier import border_cells, find_frontier, FrontierParams
+from cps_planner.core.frontier import border_cells, find_frontier, FrontierParams, label8
 from cps_planner.core.maps import analyze
 import planning_maps as pm
 
@@ -143,3 +144,13 @@ def test_deterministic_given_seed():
     f2 = find_frontier(a, reach, seed=7)
     assert (f1.candidates_ij == f2.candidates_ij).all()
     assert (f1.samples_ij == f2.samples_ij).all()
+
+
+@pytest.mark.parametrize('seed, density', [(0, 0.05), (1, 0.3), (2, 0.6)])
+def test_sparse_labels_equal_ndimage_labels(seed, density):
+    m = np.random.default_rng(seed).random((70, 93)) < density
+    m[:, -1] |= m[:, 0]              # components touching both side edges must not wrap
+    ref, n_ref = ndimage.label(m, structure=np.ones((3, 3), bool))
+    got, n = label8(m)
+    assert n == n_ref and np.array_equal(got, ref)
+    assert label8(np.zeros((4, 5), bool))[1] == 0

@@ -58,6 +58,9 @@ class ChildParams:
     between two children (m). max_samples: AND cells scored as a pair matrix.
     refine_rounds: coordinate-ascent rounds of the pair over the AND cells near each pick.
     strategy: 'score' or 'random'. keep_inside: a child already in the AND region stays.
+    region_stride: the AND region is searched on the lattice of every region_stride-th row
+    and column (plus the children's own cells): 1 is every cell; 2 (0.2 m at 0.1 m/cell)
+    costs a quarter and moves a pick by at most a cell.
     """
 
     alpha_c: float = 1.0
@@ -72,6 +75,7 @@ class ChildParams:
     refine_rounds: int = 1
     strategy: str = 'score'
     keep_inside: bool = True
+    region_stride: int = 2
     min_line_angle_rad: float = math.radians(20.0)   # hard: lines of sight from T apart
 
     def __post_init__(self):
@@ -92,6 +96,8 @@ class ChildParams:
                                 'must be in [0, pi]')
         if not isinstance(self.max_samples, int) or self.max_samples < 2:
             raise PlanningError('max_samples', self.max_samples, 'must be an int >= 2')
+        if not isinstance(self.region_stride, int) or self.region_stride < 1:
+            raise PlanningError('region_stride', self.region_stride, 'must be an int >= 1')
         if not isinstance(self.refine_rounds, int) or self.refine_rounds < 0:
             raise PlanningError('refine_rounds', self.refine_rounds, 'must be an int >= 0')
         if self.strategy not in STRATEGIES:
@@ -183,7 +189,7 @@ def block_samples(region: AndRegion, key: np.ndarray, max_samples: int) -> np.nd
     j0, j1, i0, i1 = region.window
     r = region.rows - j0
     c = region.cols - i0
-    s = max(1, int(math.ceil(math.sqrt(k / max_samples))))
+    s = max(1, int(math.ceil(region.stride * math.sqrt(k / max_samples))))
     while True:
         nbc = (i1 - i0) // s + 1
         ids = (r // s) * nbc + c // s
@@ -233,7 +239,8 @@ class ChildPlanner:
         kid_labels = np.array([comps.label_at(analysis, q) for q in kids])
         stages['child_labels_ms'] = ms_since(t1)
         region = _and_region(sight, comps, p, t, self.visibility,
-                             sorted(set(kid_labels.tolist()) - {0}))
+                             sorted(set(kid_labels.tolist()) - {0}), self.params.region_stride,
+                             kids if self.params.keep_inside else None)
         stages.update(region.stages_ms)
         out = _Search(analysis, sight, region, p, t, kids, kid_labels, self.params,
                       self.visibility, np.random.default_rng(self.seed), stages).run()
@@ -397,7 +404,7 @@ class _Search:
         if idx.size == 0:
             return self._invalid('no sampled AND cell has exact line of sight to both '
                                  'stations', targets, ~fixed)
-        block_m = math.sqrt(reg.count / max(1, idx.size)) * self.res
+        block_m = math.sqrt(reg.count / max(1, idx.size)) * reg.stride * self.res
         rad = block_m + self.res
         t0 = time.perf_counter()
         placed = [int(k) for k in np.flatnonzero(fixed)]

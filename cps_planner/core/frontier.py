@@ -15,16 +15,17 @@ Lengths in metres; cells (i, j) = (column, row) of the analysis grid. No rclpy.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 import math
 
 import numpy as np
-from scipy import ndimage
+from scipy import sparse
+from scipy.sparse import csgraph
 from scipy.spatial import cKDTree
 
 from cps_planner.core.maps import dilate_box, MapAnalysis, unique_ints
 
-_EIGHT = np.ones((3, 3), dtype=bool)
 _POOL = []  # lazily created threadpoolctl controller
 
 
@@ -51,15 +52,14 @@ class FrontierParams:
 class Frontier:
     """Borders and candidate cells of one analysis grid.
 
-    `border` (h, w): kept border cells; `walls` (h, w): occupied cells next to known free;
-    `fragment_labels` (h, w) int: 8-connected border fragment of each cell (0 none, dropped
+    `border` (h, w): kept border cells; `walls` (h, w): occupied cells next to known free
+    (computed on first use); `fragment_labels` (h, w) int: 8-connected border fragment of each cell (0 none, dropped
     fragments included); `samples_ij` (N, 2) band points (cells), `sample_cluster` (N,);
     `centroids_uv` (k, 2) K-means centroids (continuous cell coordinates); `candidates_ij`
     (K, 2) snapped, unique candidate cells (K <= k).
     """
 
     border: np.ndarray
-    walls: np.ndarray
     fragment_labels: np.ndarray
     n_fragments: int
     n_fragments_kept: int
@@ -70,10 +70,17 @@ class Frontier:
     centroids_uv: np.ndarray
     candidates_ij: np.ndarray
     k: int
+    analysis: MapAnalysis | None = field(default=None, repr=False, compare=False)
 
     @property
     def empty(self) -> bool:
         return self.candidates_ij.shape[0] == 0
+
+    @cached_property
+    def walls(self) -> np.ndarray:
+        """(h, w) occupied cells 4-adjacent to known free cells (the paper's red lines)."""
+        a = self.analysis
+        return a.occupied & neighbours4(a.free)
 
 
 def neighbours4(mask: np.ndarray) -> np.ndarray:
@@ -86,14 +93,37 @@ def neighbours4(mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def border_cells(analysis: MapAnalysis, min_fragment_m: float = 0.5):
-    """(border, walls, fragment_labels, fragment_length_m, keep) of `analysis`: raw border
-    cells with their 8-connected fragments, each fragment's length (cells x resolution) and
-    whether it is kept (length >= `min_fragment_m`); `border` holds the kept cells only."""
+def label8(mask: np.ndarray):
+    """(labels (h, w) int32, n) of the 8-connected components of `mask`, numbered from 1 in
+    raster order of their first cell, as `ndimage.label(mask, np.ones((3, 3)))`, for sparse
+    masks: a graph over the True cells only (4 forward neighbours by binary search in
+    their sorted flat indices, `csgraph.connected_components`), so the cost follows the
+    number of True cells, plus one scan for them."""
+    h, w = mask.shape
+    idx = np.flatnonzero(mask)
+    out = np.zeros((h, w), np.int32)
+    if idx.size == 0:
+        return out, 0
+    col = idx % w
+    ea, eb = [], []
+    for off, dc in ((1, 1), (w - 1, -1), (w, 0), (w + 1, 1)):    # E, SW, S, SE
+        q = idx + off
+        pos = np.minimum(np.searchsorted(idx, q), idx.size - 1)
+        ok = (idx[pos] == q) & (col + dc >= 0) & (col + dc < w)
+        ea.append(np.flatnonzero(ok))
+        eb.append(pos[ok])
+    a, b = np.concatenate(ea), np.concatenate(eb)
+    g = sparse.csr_matrix((np.ones(a.size, np.int8), (a, b)), shape=(idx.size, idx.size))
+    n, lab = csgraph.connected_components(g, directed=True, connection='weak')
+    out.ravel()[idx] = lab + 1
+    return out, int(n)
+
+
+def _fragments(analysis: MapAnalysis, min_fragment_m: float):
+    """(border, fragment_labels, fragment_length_m, keep): see `border_cells`."""
     raw = analysis.free & neighbours4(analysis.unknown)
-    walls = analysis.occupied & neighbours4(analysis.free)
-    labels, n = ndimage.label(raw, structure=_EIGHT)
-    idx = np.flatnonzero(raw)
+    labels, n = label8(raw)
+    idx = np.flatnonzero(labels)
     lab = labels.ravel()[idx]
     length = np.bincount(lab, minlength=n + 1).astype(float) * analysis.resolution
     length[0] = 0.0
@@ -101,6 +131,15 @@ def border_cells(analysis: MapAnalysis, min_fragment_m: float = 0.5):
     keep[0] = False
     border = np.zeros(raw.shape, bool)
     border.ravel()[idx[keep[lab]]] = True
+    return border, labels, length, keep
+
+
+def border_cells(analysis: MapAnalysis, min_fragment_m: float = 0.5):
+    """(border, walls, fragment_labels, fragment_length_m, keep) of `analysis`: raw border
+    cells with their 8-connected fragments, each fragment's length (cells x resolution) and
+    whether it is kept (length >= `min_fragment_m`); `border` holds the kept cells only."""
+    border, labels, length, keep = _fragments(analysis, min_fragment_m)
+    walls = analysis.occupied & neighbours4(analysis.free)
     return border, walls, labels, length, keep
 
 
@@ -112,7 +151,7 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
 
     p = params or FrontierParams()
     res = analysis.resolution
-    border, walls, labels, length, keep = border_cells(analysis, p.min_fragment_m)
+    border, labels, length, keep = _fragments(analysis, p.min_fragment_m)
     n_frag = int(length.size - 1)
     n_kept = int(keep.sum())
     border_len = float(length[keep].sum())
@@ -120,10 +159,10 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
 
     def result(samples=none, clusters=np.zeros(0, np.int64), cents=np.zeros((0, 2)),
                cands=none, k=0, used=0.0):
-        return Frontier(border=border, walls=walls, fragment_labels=labels, n_fragments=n_frag,
+        return Frontier(border=border, fragment_labels=labels, n_fragments=n_frag,
                         n_fragments_kept=n_kept, border_length_m=border_len,
                         clustered_length_m=used, samples_ij=samples, sample_cluster=clusters,
-                        centroids_uv=cents, candidates_ij=cands, k=k)
+                        centroids_uv=cents, candidates_ij=cands, k=k, analysis=analysis)
 
     if n_kept == 0:
         return result()

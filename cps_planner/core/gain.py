@@ -43,8 +43,8 @@ class GainResult:
 
     `new_cells` (K,): unknown cells visible (block-weighted at stride > 1);
     `ranges_cells` (K, n_rays): free range of ray r at angle 2*pi*r/n_rays from each
-    candidate's cell centre; `window_ij0` (i0, j0): source-grid index of the window's
-    corner the ranges were cast in (origins are candidate cell centres either way).
+    candidate's cell centre; `window_ij0` (i0, j0): source-grid index of the corner of the
+    (first) window the ranges were cast in (origins are candidate cell centres either way).
     """
 
     new_cells: np.ndarray
@@ -124,42 +124,77 @@ def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells
     return counts, ranges, n_rays
 
 
+def _groups(src: np.ndarray, m: int, shape) -> list:
+    """Candidates (indices) sharing one window: recursive halving along the longer side of
+    a group's window while that window is larger than its members' own windows together
+    (far-apart candidates on a large map get their own windows, so the cost follows the
+    candidates, not the map)."""
+    sh, sw = shape
+
+    def box(ix):
+        i0, j0 = np.maximum(0, src[ix].min(axis=0) - m)
+        i1, j1 = np.minimum([sw, sh], src[ix].max(axis=0) + m + 1)
+        return int(i0), int(j0), int(i1), int(j1)
+
+    def area(b):
+        return (b[2] - b[0]) * (b[3] - b[1])
+
+    out, todo = [], [np.arange(src.shape[0])]
+    while todo:
+        ix = todo.pop()
+        b = box(ix)
+        if ix.size == 1 or area(b) <= sum(area(box(ix[k:k + 1])) for k in range(ix.size)):
+            out.append(ix)
+            continue
+        axis = 0 if b[2] - b[0] >= b[3] - b[1] else 1
+        order = ix[np.argsort(src[ix, axis], kind='stable')]
+        todo += [order[:ix.size // 2], order[ix.size // 2:]]
+    return sorted(out, key=lambda ix: int(ix.min()))
+
+
 def expected_new_cells(analysis: MapAnalysis, cells_ij, params: GainParams | None = None
                        ) -> GainResult:
     """S of candidate cells `cells_ij` (K, 2) of `analysis.grid`: unknown cells visible
-    within the scanner's range, unknown treated as free. Works on a window of the source
-    grid around the candidates (outside `analysis`'s crop every cell is unknown and free
-    for the rays; beyond the source grid nothing exists and rays stop)."""
+    within the scanner's range, unknown treated as free. Works on windows of the source
+    grid around the candidates (`_groups`; outside `analysis`'s crop every cell is unknown
+    and free for the rays; beyond the source grid nothing exists and rays stop)."""
     p = params or GainParams()
     cells = np.asarray(cells_ij, dtype=np.int64).reshape(-1, 2)
     res = analysis.resolution
     rc = p.range_m / res
+    n_rays = p.n_rays or rays_for_range(rc, p.ray_spacing_cells * p.stride)
     if cells.shape[0] == 0:
-        n = p.n_rays or rays_for_range(rc, p.ray_spacing_cells * p.stride)
-        return GainResult(np.zeros(0), np.zeros((0, n)), n, rc, p.stride, (0, 0))
+        return GainResult(np.zeros(0), np.zeros((0, n_rays)), n_rays, rc, p.stride, (0, 0))
     box = analysis.box
     ci0, cj0 = (box.i0, box.j0) if box is not None else (0, 0)
     sh, sw = box.source_shape if box is not None else analysis.grid.shape
     ah, aw = analysis.occupied.shape
     src = cells + np.array([ci0, cj0])
-    # window: candidates +- range, clipped to the source grid (whose edge stops the rays)
+    # windows: candidates +- range, clipped to the source grid (whose edge stops the rays)
     m = int(math.ceil(rc)) + p.stride + 1
-    i0, j0 = max(0, int(src[:, 0].min()) - m), max(0, int(src[:, 1].min()) - m)
-    i1, j1 = min(sw, int(src[:, 0].max()) + m + 1), min(sh, int(src[:, 1].max()) + m + 1)
-    # outside the analysed crop every cell is unknown and free for the rays
-    blocked = np.zeros((j1 - j0, i1 - i0), bool)
-    unknown = np.ones((j1 - j0, i1 - i0), bool)
-    a0, a1 = max(i0, ci0), min(i1, ci0 + aw)
-    b0, b1 = max(j0, cj0), min(j1, cj0 + ah)
-    if a1 > a0 and b1 > b0:
-        win = (slice(b0 - j0, b1 - j0), slice(a0 - i0, a1 - i0))
-        crop = (slice(b0 - cj0, b1 - cj0), slice(a0 - ci0, a1 - ci0))
-        blocked[win] = analysis.occupied[crop]
-        unknown[win] = analysis.unknown[crop]
-    counts, ranges, n_rays = count_visible(blocked, unknown, src - np.array([i0, j0]), rc,
-                                           p.stride, p.n_rays, p.ray_spacing_cells)
+    counts = np.zeros(cells.shape[0])
+    ranges = np.zeros((cells.shape[0], n_rays))
+    corner = None
+    for ix in _groups(src, m, (sh, sw)):
+        i0, j0 = max(0, int(src[ix, 0].min()) - m), max(0, int(src[ix, 1].min()) - m)
+        i1 = min(sw, int(src[ix, 0].max()) + m + 1)
+        j1 = min(sh, int(src[ix, 1].max()) + m + 1)
+        corner = corner or (i0, j0)
+        # outside the analysed crop every cell is unknown and free for the rays
+        blocked = np.zeros((j1 - j0, i1 - i0), bool)
+        unknown = np.ones((j1 - j0, i1 - i0), bool)
+        a0, a1 = max(i0, ci0), min(i1, ci0 + aw)
+        b0, b1 = max(j0, cj0), min(j1, cj0 + ah)
+        if a1 > a0 and b1 > b0:
+            win = (slice(b0 - j0, b1 - j0), slice(a0 - i0, a1 - i0))
+            crop = (slice(b0 - cj0, b1 - cj0), slice(a0 - ci0, a1 - ci0))
+            blocked[win] = analysis.occupied[crop]
+            unknown[win] = analysis.unknown[crop]
+        counts[ix], ranges[ix], _ = count_visible(
+            blocked, unknown, src[ix] - np.array([i0, j0]), rc, p.stride, n_rays,
+            p.ray_spacing_cells)
     return GainResult(new_cells=counts, ranges_cells=ranges, n_rays=n_rays, range_cells=rc,
-                      stride=p.stride, window_ij0=(i0, j0))
+                      stride=p.stride, window_ij0=corner)
 
 
 def visible_mask(blocked: np.ndarray, cell_ij, range_cells: float, n_rays: int | None = None,

@@ -102,44 +102,66 @@ def crop_grid(grid: GridMap, box: CropBox) -> GridMap:
     return out
 
 
-def _dilate_axis0(m: np.ndarray, r: int) -> np.ndarray:
-    """OR over the centred window [k - r, k + r] along axis 0 (nothing beyond the ends)."""
-    n = m.shape[0]
+def _slices(ndim: int, axis: int, lo, hi) -> tuple:
+    s = [slice(None)] * ndim
+    s[axis] = slice(lo, hi)
+    return tuple(s)
+
+
+def dilate_axis(m: np.ndarray, r: int, axis: int) -> np.ndarray:
+    """OR over the centred window [k - r, k + r] along `axis` (nothing beyond the ends), as a
+    new array. In-place shifted ORs on slices (no transposes, whose copies cost more than
+    the ORs): 2 r passes for r <= 4, else windows doubling in O(log r) passes."""
+    m = np.asarray(m, dtype=bool)
+    n = m.shape[axis]
+    r = int(min(r, n))
+    if r <= 0:
+        return m.copy()
+
+    def sl(lo, hi):
+        return _slices(m.ndim, axis, lo, hi)
+
+    if r <= 4:
+        out = m.copy()
+        for k in range(1, min(r, n - 1) + 1):
+            out[sl(k, None)] |= m[sl(None, n - k)]
+            out[sl(None, n - k)] |= m[sl(k, None)]
+        return out
     width = 2 * r + 1
     win, cur = m, 1  # win[k] = OR of m[k : k + cur]
     while cur < width:
         step = min(cur, width - cur)
         nxt = win.copy()
         if step < n:
-            nxt[:n - step] |= win[step:]
+            nxt[sl(None, n - step)] |= win[sl(step, None)]
         win, cur = nxt, cur + step
     out = np.empty_like(m)
     if r < n:
-        out[r:] = win[:n - r]
-    # the first r rows see a window cut by the start: prefix ORs up to k + r
+        out[sl(r, None)] = win[sl(None, n - r)]
+    # the first r entries see a window cut by the start: prefix ORs up to k + r
     head = min(r, n)
-    pre = np.logical_or.accumulate(m[:min(2 * r, n)], axis=0)
-    idx = np.minimum(np.arange(head) + r, pre.shape[0] - 1)
-    out[:head] = pre[idx]
+    pre = np.logical_or.accumulate(m[sl(None, min(2 * r, n))], axis=axis)
+    idx = np.minimum(np.arange(head) + r, pre.shape[axis] - 1)
+    out[sl(None, head)] = np.take(pre, idx, axis=axis)
     return out
 
 
 def dilate_box(mask: np.ndarray, ry: int, rx: int) -> np.ndarray:
     """Cells within a (2 ry + 1) x (2 rx + 1) box of a True cell of `mask` (beyond the
-    array: False). Shifted ORs with doubling steps: O(log r) boolean passes per axis."""
+    array: False): `dilate_axis` along each axis."""
     out = np.asarray(mask, dtype=bool)
     if ry > 0:
-        out = _dilate_axis0(out, int(ry))
+        out = dilate_axis(out, int(ry), 0)
     if rx > 0:
-        out = np.ascontiguousarray(_dilate_axis0(np.ascontiguousarray(out.T), int(rx)).T)
+        out = dilate_axis(out, int(rx), 1)
     return out
 
 
 def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
     """Cells whose squared centre distance (cells^2) to some True cell of `mask` is below
     the integer `d2_limit` (`d2_limit` <= 1: `mask` itself). Written as a union of
-    axis-aligned boxes, each a few shifted ORs, so the cost is a few passes over the
-    array."""
+    axis-aligned boxes (half widths a, half heights b(a)); the column dilations are shared
+    (each box's grows the previous one's), so the cost is a few passes per box."""
     mask = np.asarray(mask, dtype=bool)
     if d2_limit <= 1 or not mask.any():
         return mask.copy()
@@ -148,10 +170,17 @@ def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
     inside = (a[:, None] ** 2 + a[None, :] ** 2) < d2_limit   # [a, b]
     # half height b(a) of the disc column at horizontal offset a (inside[a, 0] is True)
     b = r - np.argmax(inside[:, ::-1], axis=1)
-    out = np.zeros(mask.shape, dtype=bool)
-    for bb in np.unique(b):
+    out = None
+    cols, done = mask, 0
+    for bb in np.unique(b)[::-1]:              # tallest box first: narrowest columns
         aa = int(a[b == bb].max())  # widest column offset with that half height
-        out |= dilate_box(mask, int(bb), aa)
+        cols = dilate_axis(cols, aa - done, 1) if aa > done else cols
+        done = aa
+        box = dilate_axis(cols, int(bb), 0) if bb > 0 else cols
+        if out is None:
+            out = box.copy() if box is cols else box
+        else:
+            out |= box
     return out
 
 

@@ -58,7 +58,7 @@ class ParentParams:
     min_gain_cells: float = 100.0   # a candidate must expect at least this many new cells
     min_travel_m: float = 0.1       # L is clamped to at least this (guards L = 0)
     geodesic_factor: int = 0        # block factor of the travel-distance graph; 0 = auto
-    geodesic_max_nodes: int = 120_000  # auto factor: about this many graph nodes at most
+    geodesic_max_nodes: int = 20_000  # auto factor: about this many graph nodes at most
     map: MapParams = field(default_factory=MapParams)
     frontier: FrontierParams = field(default_factory=FrontierParams)
     gain: GainParams = field(default_factory=GainParams)

@@ -202,16 +202,18 @@ class SafePathPlanner:
         return np.stack([np.asarray(x, float), np.asarray(y, float)], axis=1)
 
     def _samples(self, a_uv, b_uv):
-        """One point inside every cell that the segments a -> b (M, 2) pass through (the
-        midpoints between consecutive grid-line crossings, i.e. an exact supercover up to
-        segments running exactly through a lattice point), and the end points:
-        (points (S, 2), owner (S,))."""
+        """One point inside every cell that the segments a -> b (M, 2) pass through: a hair
+        (1e-7 cell) before and after each grid-line crossing, plus the end points, i.e. an
+        exact supercover (a segment through a lattice point enters only the two diagonal
+        cells, as 8-connected moves do): (points (S, 2), owner (S,)). No sorting."""
         a = np.atleast_2d(np.asarray(a_uv, dtype=float))
         b = np.atleast_2d(np.asarray(b_uv, dtype=float))
         a, b = np.broadcast_arrays(a, b)
         m = a.shape[0]
         d = b - a
-        ts, owners = [np.zeros(m), np.ones(m)], [np.arange(m), np.arange(m)]
+        length = np.hypot(d[:, 0], d[:, 1])
+        hair = 1e-7 / np.maximum(length, 1e-300)
+        pts, owners = [a, b], [np.arange(m), np.arange(m)]
         for ax in (0, 1):
             lo = np.minimum(a[:, ax], b[:, ax])
             hi = np.maximum(a[:, ax], b[:, ax])
@@ -221,21 +223,11 @@ class SafePathPlanner:
                 continue
             own = np.repeat(np.arange(m), n)
             k = np.arange(own.size) - np.repeat(np.cumsum(n) - n, n)
-            line = first[own] + k
-            ts.append((line - a[own, ax]) / d[own, ax])
-            owners.append(own)
-        t = np.concatenate(ts)
-        own = np.concatenate(owners)
-        order = np.lexsort((t, own))
-        t, own = t[order], own[order]
-        same = own[1:] == own[:-1]
-        mid = 0.5 * (t[1:] + t[:-1])[same]
-        o = own[1:][same]
-        pts = a[o] + d[o] * mid[:, None]
-        # plus the end points themselves (a point on a cell edge counts in the cell `floor`
-        # gives, as GridMap.world_to_cell does)
-        return (np.concatenate([pts, a, b]),
-                np.concatenate([o, np.arange(m), np.arange(m)]))
+            t = (first[own] + k - a[own, ax]) / d[own, ax]
+            for side in (-1.0, 1.0):
+                pts.append(a[own] + d[own] * (t + side * hair[own])[:, None])
+                owners.append(own)
+        return np.concatenate(pts), np.concatenate(owners)
 
     def _cell_values(self, pts, layer, outside):
         i = np.floor(pts[:, 0]).astype(np.int64)
@@ -310,10 +302,9 @@ class SafePathPlanner:
         k = max(1, int(round(spacing_m / self.res)))
         if k > 1 and jj.size:
             ids = (jj // k) * ((obst.shape[1] // k) + 1) + ii // k
-            lowest = np.iinfo(np.int64).min
-            first = np.full(int(ids.max()) + 1, lowest, dtype=np.int64)
-            np.maximum.at(first, ids, -np.arange(ids.size))   # first boundary cell per block
-            keep = -first[first > lowest]
+            order = np.argsort(ids, kind='stable')          # first boundary cell per block
+            srt = ids[order]
+            keep = order[np.concatenate([[True], srt[1:] != srt[:-1]])]
             jj, ii = jj[keep], ii[keep]
         pts = np.stack([ii + i0 - 1 + 0.5, jj + j0 - 1 + 0.5], axis=1).astype(float)
         empty = Roadmap(np.zeros((0, 2)), np.zeros((0, 2), np.int64), np.zeros(0),

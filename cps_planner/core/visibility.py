@@ -30,7 +30,7 @@ import weakref
 import numpy as np
 from scipy import ndimage
 
-from cps_planner.core.maps import MapAnalysis
+from cps_planner.core.maps import MapAnalysis, unique_ints
 # the planning cores share one error type (defined with the parent planner), re-exported here
 from cps_planner.core.parent import PlanningError
 from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, TWO_PI
@@ -440,7 +440,9 @@ class AndRegion:
     component label (a child can reach a cell iff its own label matches); `window`:
     (j0, j1, i0, i1) of the full grid that was searched; `shape`: the full grid's shape.
     `parent_xy` / `target_xy`: the two stations (m). `stages_ms`: time per stage.
-    `grid_geometry`: (resolution, origin_x, origin_y, origin_yaw) for `xy`.
+    `grid_geometry`: (resolution, origin_x, origin_y, origin_yaw) for `xy`. `stride`: the
+    region holds the cells of the lattice of rows and columns that are multiples of it
+    (1: every cell), plus the cells of the points it was asked to include.
     """
 
     shape: tuple[int, int]
@@ -453,6 +455,7 @@ class AndRegion:
     reason: str = ''
     stages_ms: dict = field(default_factory=dict)
     grid_geometry: tuple = (0.1, 0.0, 0.0, 0.0)
+    stride: int = 1
 
     @property
     def count(self) -> int:
@@ -544,8 +547,20 @@ def _empty_region(sight: SightMap, p, t, reason, stages):
                      stages_ms=stages, grid_geometry=_geometry(sight.grid))
 
 
+def _label_ok(lab: np.ndarray, reach_labels) -> np.ndarray:
+    """Cells whose traversable component label is any (None) or one of `reach_labels`."""
+    if reach_labels is None:
+        return lab > 0
+    if len(reach_labels) == 1:
+        return lab == reach_labels[0]
+    return np.isin(lab, reach_labels)
+
+
 def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityParams,
-                reach_labels=None) -> AndRegion:
+                reach_labels=None, stride: int = 1, include_xy=None) -> AndRegion:
+    """The AND region (see `and_region`) on the lattice of cells whose row and column are
+    multiples of `stride` (1: every cell), plus the cells of the points `include_xy`
+    ((N, 2) m, e.g. the children) that qualify."""
     t0 = time.perf_counter()
     stages = {}
     g = sight.grid
@@ -592,32 +607,49 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
     i0 = max(i0, int(math.floor(np.nanmin(lo))))
     i1 = min(i1, int(math.ceil(np.nanmax(hi))) + 1)
     win = (j0, j1, i0, i1)
-    lab = comps.labels[j0 - cw[0]:j1 - cw[0], i0 - cw[2]:i1 - cw[2]]
-    if reach_labels is None:
-        cand = lab > 0
-    elif len(reach_labels) == 1:
-        cand = lab == reach_labels[0]
-    else:
-        cand = np.isin(lab, reach_labels)
-    ci = np.arange(i0, i1, dtype=float)
-    cand &= (ci[None, :] >= lo[:, None]) & (ci[None, :] <= hi[:, None])
+    # the lattice of cells whose row and column are multiples of `stride`
+    st = max(1, int(stride))
+    r0, c0 = (-j0) % st, (-i0) % st
+    lab = comps.labels[j0 - cw[0] + r0:j1 - cw[0]:st, i0 - cw[2] + c0:i1 - cw[2]:st]
+    lo, hi = lo[r0::st], hi[r0::st]
+    lr = np.arange(j0 + r0, j1, st)                 # lattice rows and columns (grid indices)
+    lc = np.arange(i0 + c0, i1, st)
+    cand = _label_ok(lab, reach_labels)
+    cand &= (lc[None, :] >= lo[:, None]) & (lc[None, :] <= hi[:, None])
     # the small discs inside min_range of each station
     for o in (po, to):
         a0, a1, b0, b1 = _disc_window(win, o, rmin)
-        if a1 > a0 and b1 > b0:
-            du = np.arange(b0, b1) + 0.5 - o[0]
-            dv = np.arange(a0, a1) + 0.5 - o[1]
-            near = dv[:, None] ** 2 + du[None, :] ** 2 < rmin * rmin
-            cand[a0 - j0:a1 - j0, b0 - i0:b1 - i0] &= ~near
+        ra, rb = np.searchsorted(lr, [a0, a1])
+        ca, cb = np.searchsorted(lc, [b0, b1])
+        if rb > ra and cb > ca:
+            du = lc[ca:cb] + 0.5 - o[0]
+            dv = lr[ra:rb] + 0.5 - o[1]
+            cand[ra:rb, ca:cb] &= ~(dv[:, None] ** 2 + du[None, :] ** 2 < rmin * rmin)
     rr, cc = np.nonzero(cand)
+    rows, cols, labels = lr[rr], lc[cc], lab[rr, cc]
+    if include_xy is not None and st > 1:
+        # cells of these points (robots standing there) tested one by one, off the lattice
+        q = sight.xy_to_uv(include_xy)
+        qi, qj = np.floor(q[:, 0]).astype(np.int64), np.floor(q[:, 1]).astype(np.int64)
+        ok = (qj >= j0) & (qj < j1) & (qi >= i0) & (qi < i1) & ((qj % st != 0) | (qi % st != 0))
+        qi, qj = qi[ok], qj[ok]
+        ql = comps.labels[qj - cw[0], qi - cw[2]]
+        cu, cv = qi + 0.5, qj + 0.5
+        dp2 = (cu - po[0]) ** 2 + (cv - po[1]) ** 2
+        dt2 = (cu - to[0]) ** 2 + (cv - to[1]) ** 2
+        ok = _label_ok(ql, reach_labels) & (dp2 <= rmax * rmax) & (dt2 <= rmax * rmax) & \
+            (dp2 >= rmin * rmin) & (dt2 >= rmin * rmin)
+        if ok.any():
+            key = unique_ints(qj[ok] * (i1 + 1) + qi[ok])
+            rows = np.concatenate([rows, key // (i1 + 1)])
+            cols = np.concatenate([cols, key % (i1 + 1)])
+            labels = np.concatenate([labels, comps.labels[rows[-key.size:] - cw[0],
+                                                          cols[-key.size:] - cw[2]]])
     stages['and_candidates_ms'] = ms_since(t0)
-    if rr.size == 0:
+    if rows.size == 0:
         stages['and_region_ms'] = ms_since(t0)
         return _empty_region(sight, p, t, 'no traversable cell within the working distance '
                              'of both stations', stages)
-    rows = rr + j0
-    cols = cc + i0
-    labels = lab[rr, cc]
     pts = np.empty((rows.size, 2), dtype=np.float32)
     pts[:, 0] = cols
     pts[:, 1] = rows
@@ -636,4 +668,4 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
     reason = '' if rows.size else 'no traversable cell in range is visible from both stations'
     return AndRegion(shape=g.shape, window=win, rows=rows, cols=cols, labels=labels,
                      parent_xy=p, target_xy=t, reason=reason, stages_ms=stages,
-                     grid_geometry=_geometry(g))
+                     grid_geometry=_geometry(g), stride=st)
