@@ -110,6 +110,8 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     # localisation and mapping
     _T('/{robot}/pose', 'geometry_msgs/msg/PoseWithCovarianceStamped', 'POSE',
        'map (map_frame)', 'localizer_node', 'CPS estimate with 6x6 covariance (never the truth)'),
+    _T('/localizer/status', 'diagnostic_msgs/msg/DiagnosticStatus', 'STATUS', '-',
+       'localizer_node', 'outcome of the latest epoch: program, epoch_stamp_ns, accepted, reason'),
     _T('/{robot}/pose_stamped', 'geometry_msgs/msg/PoseStamped', 'POSE', 'map (map_frame)',
        'localizer_node', 'the same estimate without covariance, for viewers'),
     _T('/map', 'nav_msgs/msg/OccupancyGrid', 'MAP', 'map (map_frame)', 'mapper_node',

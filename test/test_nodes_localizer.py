@@ -87,6 +87,7 @@ def test_cps_cycle_estimates_within_covariance(team):
 def test_bad_epochs_are_logged_and_node_keeps_working(team):
     nodes, c = team
     loc = nodes.procs[2]
+    c.subscribe('/localizer/status', DiagnosticStatus, qos.STATUS)
     pub = c.publisher('/parent/total_station/points', PointCloud2, qos.MEASUREMENT)
     c.wait_subscribers(pub)
     ep = make_epoch([0, 1], [[5.0, 0.1, 0.0], [float('nan'), 1.0, 0.0]],
@@ -94,6 +95,10 @@ def test_bad_epochs_are_logged_and_node_keeps_working(team):
     pub.publish(create_cloud(ep, 'parent/total_station', stamp=1))  # bypasses validation
     wait_for(lambda: 'range' in loc.log_text() and 'rejected' in loc.log_text(), 15,
              'the NaN range logged')
+    st = c.wait_message('/localizer/status', 10, pred=lambda m: any(
+        kv.key == 'epoch_stamp_ns' and kv.value == '1' for kv in m.values))
+    vals = {kv.key: kv.value for kv in st.values}
+    assert vals['accepted'] == 'False' and 'range' in vals['reason']
     ok = make_epoch([0], [[5.0, 0.1, 0.0]], [[1e-6, 1e-11, 1e-11]])
     pub.publish(measurements_to_msg(ok, 'odom', stamp=2))
     wait_for(lambda: "'odom'" in loc.log_text() or 'odom' in loc.log_text(), 15,

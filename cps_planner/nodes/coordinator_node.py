@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -83,6 +84,10 @@ class CoordinatorNode(Node):
                                  lambda m: setattr(self, 'subgoals', m), qos.PLAN)
         self.create_subscription(DiagnosticStatus, '/planner/status',
                                  lambda m: setattr(self, 'planner_status', _values(m)),
+                                 qos.STATUS)
+        self.localizer_status: dict | None = None
+        self.create_subscription(DiagnosticStatus, '/localizer/status',
+                                 lambda m: setattr(self, 'localizer_status', _values(m)),
                                  qos.STATUS)
         self.create_subscription(DiagnosticStatus, '/mapper/status',
                                  lambda m: setattr(self, 'mapper_status', _values(m)),
@@ -291,6 +296,12 @@ class CoordinatorNode(Node):
             if a.program == 'points' or not res.success:
                 self.failure(f'measurement {a.program}: {res.message}')
                 return False
+        stamp = re.search(r'stamp_ns=(\d+)', res.message)
+        ls = self.localizer_status or {}
+        if stamp and ls.get('epoch_stamp_ns') == stamp.group(1) and \
+                ls.get('accepted') == 'False':
+            self.failure(f'localizer refused the {a.program} epoch: {ls.get("reason", "")}')
+            return False
         who = self.pending['who']
         if all(self.est.get(r, (0, 0, 0, -1))[3] > self.pending['before'][r] for r in who):
             for r in who:

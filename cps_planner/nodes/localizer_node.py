@@ -15,6 +15,7 @@ import math
 import os
 from pathlib import Path
 
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 import numpy as np
 from rclpy.node import Node
@@ -72,6 +73,8 @@ class LocalizerNode(Node):
                 PoseWithCovarianceStamped, topic('/{robot}/pose').name_for(robot=n), qos.POSE)
             self.stamped_pubs[n] = self.create_publisher(
                 PoseStamped, topic('/{robot}/pose_stamped').name_for(robot=n), qos.POSE)
+        self.status_pub = self.create_publisher(DiagnosticStatus, '/localizer/status',
+                                                qos.STATUS)
         for program, cb in (('points', self.on_points), ('resection', self.on_resection)):
             self.create_subscription(
                 PointCloud2,
@@ -97,7 +100,19 @@ class LocalizerNode(Node):
             return measurements_from_msg(msg, expected_frame=self.frame)
         except (MeasurementError, ValueError) as e:
             self.get_logger().error(f'{program} epoch rejected: {e}')
+            self.report(program, stamp, False, str(e))
             return None
+
+    def report(self, program: str, stamp_ns: int, accepted: bool, reason: str = ''):
+        """/localizer/status: the outcome of the latest epoch, so the coordinator need not
+        wait for a pose that will not come."""
+        msg = DiagnosticStatus(name='localizer', hardware_id=self.get_name(),
+                               message='accepted' if accepted else 'rejected')
+        msg.level = DiagnosticStatus.OK if accepted else DiagnosticStatus.WARN
+        vals = {'program': program, 'epoch_stamp_ns': stamp_ns, 'accepted': accepted,
+                'reason': reason, 'epochs': self.epochs}
+        msg.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
+        self.status_pub.publish(msg)
 
     def on_points(self, msg):
         epoch = self._epoch(msg, 'points')
@@ -109,11 +124,13 @@ class LocalizerNode(Node):
             res = self.core.locate_children(epoch)
         except LocalizationError as e:
             self.get_logger().error(f'points epoch rejected: {e}')
+            self.report('points', stamp_to_ns(msg.header.stamp), False, str(e))
             return
         stamp = stamp_to_ns(msg.header.stamp)
         names = [self.p.child_names[t] for t in res.targets]
         for n in names:
             self.stamp_ns[n] = stamp
+        self.report('points', stamp, True)
         self._done(names, 'located ' + ', '.join(
             f'{n} ({q.x_m:.3f}, {q.y_m:.3f}) sd {math.sqrt(q.cov[0, 0] + q.cov[1, 1]) * 1e3:.1f}'
             ' mm' for n, q in zip(names, res.positions)))
@@ -126,8 +143,10 @@ class LocalizerNode(Node):
             res = self.core.resect_parent(epoch)
         except LocalizationError as e:
             self.get_logger().error(f'resection epoch rejected: {e}')
+            self.report('resection', stamp_to_ns(msg.header.stamp), False, str(e))
             return
         self.stamp_ns[self.p.parent_name] = stamp_to_ns(msg.header.stamp)
+        self.report('resection', self.stamp_ns[self.p.parent_name], True)
         q = res.pose
         sd = math.sqrt(q.cov[0, 0] + q.cov[1, 1]) * 1e3
         self._done([self.p.parent_name],

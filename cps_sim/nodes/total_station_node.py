@@ -85,12 +85,13 @@ class TotalStationNode(Node):
         targets = {k: self.truth.poses[n][:2] for k, n in enumerate(self.p.child_names)}
         epoch = self.instrument.measure(parent, targets)
         self.epochs += 1
-        msg = measurements_to_msg(epoch.points, self.frame, stamp=self.get_clock().now())
+        stamp = self.get_clock().now()
+        msg = measurements_to_msg(epoch.points, self.frame, stamp=stamp)
         self.pubs[program].publish(msg)
         seen = [self.p.child_names[t] for t in epoch.targets]
         rejected = {self.p.child_names[t]: why for t, why in epoch.rejected.items()}
         res.success = len(seen) > 0
-        res.message = f'epoch {self.epochs}: measured {seen}' + (
+        res.message = f'epoch {self.epochs} stamp_ns={stamp.nanoseconds}: measured {seen}' + (
             f'; not measured {rejected}' if rejected else '')
         if rejected:   # rclpy requires one severity per call site
             self.get_logger().warning(f'measure_{program}: {res.message}')
