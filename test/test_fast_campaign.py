@@ -1,0 +1,158 @@
+"""The in-process campaign engine (`cps_planner.fast_campaign`) on the small yard of
+test_campaign.py: whole campaigns with the real cores, no DDS, about a second each."""
+import json
+import math
+
+import pytest
+
+from cps_planner.fast_campaign import (FastCampaignError, main, run_campaign, ScanState,
+                                       TIMING_KEYS)
+from cps_sim.world import load_world
+
+SMALL_WORLD = """\
+name: test_yard
+resolution: 0.1
+bounds: [0.0, 0.0, 36.0, 24.0]
+default_height_m: 4.0
+fence: true
+start: [6.0, 12.0]
+obstacles:
+  - polygon: [[12, 4], [20, 4], [20, 10], [12, 10]]
+    height_m: 6.0
+  - polygon: [[14, 15], [24, 15], [24, 20], [14, 20]]
+    height_m: 5.0
+  - circle: [29.0, 9.0, 1.5]
+    height_m: 8.0
+"""
+METRIC_KEYS = ('scans', 'coverage', 'parent_travel_m', 'child_travel_m', 'subgoal_retrievals',
+               'final_parent_error_m', 'error_pct_of_travel', 'predicted_sigma_m',
+               'plan_ms_p50', 'plan_ms_p95', 'wall_s', 'seed', 'world')
+
+
+@pytest.fixture(scope='module')
+def world_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp('yard') / 'yard.yaml'
+    path.write_text(SMALL_WORLD)
+    return path
+
+
+@pytest.fixture(scope='module')
+def world(world_file):
+    return load_world(world_file)
+
+
+@pytest.fixture(scope='module')
+def full(world):
+    lines = []
+    return run_campaign(world, seed=3, progress=lines.append), lines
+
+
+def _stable(metrics: dict) -> dict:
+    return {k: v for k, v in metrics.items() if k not in TIMING_KEYS}
+
+
+def test_campaign_until_done_covers_the_yard(full):
+    res, lines = full
+    assert res.phase == 'finished' and res.reason.startswith('planner done'), res.reason
+    assert res.coverage >= 0.99
+    assert res.scans >= 3 and len(res.history) == res.scans == len(res.stations)
+    assert res.failures == ()
+    assert res.parent_travel_m > 10.0 and all(t > 1.0 for t in res.child_travel_m)
+    m = res.metrics()
+    for key in METRIC_KEYS:
+        assert key in m, key
+    assert m['scans'] == res.scans and len(m['history']) == res.scans
+    assert [h['scan'] for h in m['history']] == list(range(1, res.scans + 1))
+    json.dumps(m)                                    # plain JSON types only
+    # coverage and travel per scan grow; the last entry is the final state
+    cov = [h.coverage for h in res.history]
+    travel = [h.parent_travel_m for h in res.history]
+    assert cov == sorted(cov) and travel == sorted(travel)
+    assert cov[-1] == pytest.approx(res.coverage)
+    assert travel[-1] == pytest.approx(res.parent_travel_m)
+    assert res.plan_ms and all(t > 0 for t in res.plan_ms)
+    assert any('scan 1 ' in s for s in lines) and lines[-1].startswith('[fast] finished')
+
+
+def test_same_seed_gives_the_same_campaign(world, full):
+    res, _ = full
+    again = run_campaign(world, seed=3, progress=None)
+    assert _stable(again.metrics(tracks=True)) == _stable(res.metrics(tracks=True))
+    assert (again.grid.data == res.grid.data).all()
+    other = run_campaign(world, seed=4, max_scans=2, progress=None)
+    assert other.history[1] != res.history[1]        # the seed does reach the noise
+
+
+def test_error_stays_within_the_predicted_sigma(full):
+    """What holds per scan: error <= 4 sigma + 1 mm, and the predicted yaw sigma never
+    decreases. The position sigma sqrt(var_x + var_y) need not grow: the yaw error's lever
+    arm changes with the station, and it does shrink between some scans on these maps."""
+    res, _ = full
+    h: list[ScanState] = list(res.history)
+    assert h[0].predicted_sigma_m == 0.0 and h[0].error_m == pytest.approx(0.0, abs=1e-12)
+    assert all(s.predicted_sigma_m > 0 for s in h[1:])
+    for s in h:
+        assert s.error_m <= 4.0 * s.predicted_sigma_m + 1e-3, s
+        assert math.hypot(s.est_xy[0] - s.true_xy[0], s.est_xy[1] - s.true_xy[1]) == \
+            pytest.approx(s.error_m)
+    yaw = [s.predicted_sigma_yaw_rad for s in h]
+    assert all(b >= a - 1e-15 for a, b in zip(yaw, yaw[1:])), yaw
+    assert res.predicted_sigma_m == pytest.approx(h[-1].predicted_sigma_m)
+    assert res.final_parent_error_m == pytest.approx(h[-1].error_m)
+
+
+def test_random_child_strategy_and_three_children_run(world):
+    res = run_campaign(world, seed=2, child_strategy='random', max_scans=3, progress=None)
+    assert res.phase == 'finished' and res.scans == 3 and res.reason == 'max_scans 3 reached'
+    assert res.child_strategy == 'random'
+    three = run_campaign(world, seed=2, children=3, max_scans=2, progress=None)
+    assert three.scans == 2 and len(three.child_travel_m) == 3
+
+
+def test_parameter_overrides_reach_the_nodes(world):
+    # flat: every node declaring min_gain_cells (the parent planner) -> done after scan 1
+    res = run_campaign(world, seed=3, params={'min_gain_cells': 1e9}, progress=None)
+    assert res.phase == 'finished' and res.scans == 1
+    assert 'nothing left to see' in res.reason
+    # by node, as a --params YAML
+    res = run_campaign(world, seed=3, progress=None,
+                       params={'coordinator_node': {'ros__parameters': {'max_scans': 2}}})
+    assert res.scans == 2
+
+
+def test_refused_measurements_fail_after_max_retries(world):
+    # the children start 2 m from the parent: out of a 1.5 m total station's reach
+    res = run_campaign(world, seed=3, progress=None,
+                       params={'total_station_node': {'max_range_m': 1.5},
+                               'coordinator_node': {'max_retries': 2}})
+    assert res.phase == 'failed' and res.scans == 0
+    assert len(res.failures) == 3 and res.retries_last == 3
+    assert 'measurement points' in res.failures[0] and 'out of range' in res.failures[0]
+    assert 'never located' in res.reason
+
+
+@pytest.mark.parametrize('kw, field', [
+    (dict(parent_strategy='greedy'), 'parent_strategy'),
+    (dict(child_strategy='error_aware'), 'child_strategy'),
+    (dict(children=1), 'children'),
+    (dict(params={'no_such_param': 1}), 'no_such_param'),
+    (dict(params={'mapper_node': {'resolution': 'fine'}}), 'mapper_node.resolution'),
+    (dict(params={'laser_scanner_node': {'max_range_m': -1.0}}), 'max_range_m'),
+])
+def test_bad_input_names_the_field(world, kw, field):
+    with pytest.raises(FastCampaignError, match=field):
+        run_campaign(world, progress=None, **kw)
+
+
+def test_cli_prints_json_and_writes_metrics(world_file, tmp_path, capsys):
+    out = tmp_path / 'out'
+    code = main(['--world', str(world_file), '--seed', '3', '--max-scans', '2',
+                 '--out', str(out)])
+    assert code == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert any(s.startswith('[fast] scan 2') for s in lines)
+    last = json.loads(lines[-1])
+    assert last['scans'] == 2 and 'history' not in last and last['seed'] == 3
+    saved = json.loads((out / 'metrics.json').read_text())
+    assert len(saved['history']) == 2 and saved['coverage'] == last['coverage']
+    assert (out / 'map.yaml').exists() and (out / 'map.pgm').exists()
