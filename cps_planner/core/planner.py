@@ -175,4 +175,10 @@ class CpsPlanner:
 
         ana = grid_or_analysis if isinstance(grid_or_analysis, MapAnalysis) else \
             analyze(grid_or_analysis, self.params.parent.map, crop=True)
-        return path_planner(ana, self.params.paths).plan(start_xy, goal_xy)
+        a = np.asarray(start_xy, dtype=float)
+        b = np.asarray(goal_xy, dtype=float)
+        if np.all(np.isfinite(a)) and np.all(np.isfinite(b)) and np.hypot(*(b - a)) < 0.01:
+            # already there: no detour over the roadmap
+            return SafePath(xy=np.array([a, b]), length_m=float(np.hypot(*(b - a))),
+                            min_clearance_m=float('nan'), direct=True, stages_ms={})
+        return path_planner(ana, self.params.paths).plan(a, b)

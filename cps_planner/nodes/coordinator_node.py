@@ -227,6 +227,10 @@ class CoordinatorNode(Node):
     def begin_drive(self, a: Drive):
         self.pending = {}
         for robot, goal in a.goals.items():
+            e = self.est.get(robot)
+            if e is not None and robot not in self.stale and \
+                    math.hypot(goal[0] - e[0], goal[1] - e[1]) <= self.p.stay_tol_m:
+                continue       # already there (and located): nothing to drive
             req = GetPlan.Request()
             x, y, yaw, _ = self.est.get(robot, (*self.last_fix.get(robot, (0, 0, 0)), 0))
             req.start = pose_stamped(x, y, 0.0, yaw, self.p.map_frame,

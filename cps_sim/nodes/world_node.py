@@ -34,7 +34,8 @@ PARAMS = [
     Param('start_yaw', 0.0, 'parent start heading in rad', (-math.pi, math.pi)),
     Param('child_spacing_m', 2.0, 'children start on a ring of this radius around the parent',
           (1.4, 20.0)),
-    Param('robot_radius_m', 0.25, 'physical footprint radius in m (the planners keep 0.3 m)',
+    Param('robot_radius_m', 0.2, 'physical footprint radius in m (the planners keep 0.3 m: '
+          'one cell of margin for walls the map places a cell off)',
           (0.05, 2.0)),
     Param('speed_mps', 1.0, 'driving speed in m/s', (0.01, 10.0)),
     Param('yaw_rate_radps', 1.0, 'turning rate in rad/s', (0.01, 10.0)),
