@@ -439,8 +439,12 @@ class Team:
         bad |= outside
         clear = None
         if not robot.flying:
-            clear = _clearance_at(g, self._clearance, pts)
-            bad |= (clear < robot.radius_m) & (clear < clear[0] - 1e-9)
+            clear = _clearance_at(g, self._clearance, pts, finite=True)
+            # the clearance field is interpolated from cell-centre distances: it is exact
+            # only to about half a cell, so a move is refused when it comes closer than the
+            # radius by more than that (or, already too close, closer still by more than it)
+            tol = 0.5 * g.resolution
+            bad |= (clear < robot.radius_m - tol) & (clear < clear[0] - tol)
         others = [o for o in self.robots
                   if o is not robot and self.robot_collisions and not robot.flying
                   and not o.flying]
@@ -470,11 +474,13 @@ class Team:
         return stop, why
 
 
-def _clearance_at(grid: GridMap, clearance: np.ndarray, pts_xy) -> np.ndarray:
-    """Clearance (m) at world points, bilinear between cell centres; 0 off the grid."""
+def _clearance_at(grid: GridMap, clearance: np.ndarray, pts_xy,
+                  finite: bool = False) -> np.ndarray:
+    """Clearance (m) at world points, bilinear between cell centres; 0 off the grid.
+    `finite`: the field holds no inf (skips a whole-grid copy per call)."""
     p = np.asarray(pts_xy, dtype=float).reshape(-1, 2)
     u, v = grid.world_to_cell_float(p[:, 0], p[:, 1])
-    c = np.where(np.isfinite(clearance), clearance, 1e9)
+    c = clearance if finite else np.where(np.isfinite(clearance), clearance, 1e9)
     out = ndimage.map_coordinates(c, [v - 0.5, u - 0.5], order=1, mode='nearest')
     off = (u < 0) | (v < 0) | (u >= grid.width) | (v >= grid.height)
     out[off] = 0.0

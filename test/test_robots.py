@@ -74,7 +74,8 @@ def test_path_through_wall_fails_with_reason():
     assert 'parent' in p.reason and 'obstacle' in p.reason
     assert f'({p.x:.2f}, {p.y:.2f})' in p.reason
     wall_face = 9.9                              # occupied cells span x in [9.9, 10.2)
-    assert wall_face - 0.3 - 0.1 <= p.x <= wall_face - 0.3 + 1e-9
+    tol = 0.5 * RES                              # the clearance field is exact to half a cell
+    assert wall_face - 0.3 - 0.1 <= p.x <= wall_face - 0.3 + tol + 1e-9
     assert p.travel_m == pytest.approx(p.x - 5.0)
     # a failed robot stays put and accepts a new command
     t.step(1.0)
