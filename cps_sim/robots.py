@@ -442,9 +442,9 @@ class Team:
             clear = _clearance_at(g, self._clearance, pts, finite=True)
             # the clearance field is interpolated from cell-centre distances: it is exact
             # only to about half a cell, so a move is refused when it comes closer than the
-            # radius by more than that (or, already too close, closer still by more than it)
+            # radius by more than that; a robot already that close may only move away
             tol = 0.5 * g.resolution
-            bad |= (clear < robot.radius_m - tol) & (clear < clear[0] - tol)
+            bad |= (clear < robot.radius_m - tol) & (clear < clear[0] - 1e-9)
         others = [o for o in self.robots
                   if o is not robot and self.robot_collisions and not robot.flying
                   and not o.flying]

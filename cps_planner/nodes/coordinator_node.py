@@ -55,6 +55,23 @@ def _values(msg) -> dict:
     return {kv.key: kv.value for kv in msg.values}
 
 
+def _retrace(xy: np.ndarray, driver: dict) -> np.ndarray:
+    """The path `xy` (N, 3) reversed from the point nearest to where the driver reports the
+    robot (its odometry; x_m/y_m in the driver status) back to the path's start."""
+    try:
+        q = np.array([float(driver['x_m']), float(driver['y_m'])])
+    except (KeyError, ValueError):
+        return xy[::-1].copy()
+    a, b = xy[:-1, :2], xy[1:, :2]
+    d = b - a
+    t = np.clip(np.einsum('ij,ij->i', q - a, d) / np.maximum(np.einsum('ij,ij->i', d, d),
+                                                            1e-12), 0.0, 1.0)
+    foot = a + t[:, None] * d
+    k = int(np.argmin(np.hypot(*(foot - q).T)))
+    head = np.concatenate([xy[:k + 1], [[foot[k, 0], foot[k, 1], xy[k, 2]]]])
+    return head[::-1].copy()
+
+
 class CoordinatorNode(Node):
     def __init__(self):
         super().__init__('coordinator_node')
@@ -121,6 +138,7 @@ class CoordinatorNode(Node):
         self.pending = {}                # futures of the current action
         self.goal_ids = {}
         self.goal_seq = 0
+        self.last_paths = {}             # robot -> the (N, 3) path it was last sent along
         self.history = []                # (scan, x, y) of the scan stations (estimates)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0 / p.tick_hz, self.tick, clock=self.steady)
@@ -218,14 +236,28 @@ class CoordinatorNode(Node):
     # -- actions ----------------------------------------------------------------------------
     def begin(self, a):
         if isinstance(a, Drive):
-            self.begin_drive(a)
+            self.begin_drive(a, back=a.step == -2)
         elif isinstance(a, Measure):
             self.begin_measure(a)
         elif isinstance(a, Scan):
             self.begin_scan()
 
-    def begin_drive(self, a: Drive):
+    def begin_drive(self, a: Drive, back: bool = False):
         self.pending = {}
+        if back:
+            # a robot that was not located again does not know where it stands: it drives
+            # back along the path it came (reversed), which is known to be safe
+            for robot, goal in a.goals.items():
+                xy = self.last_paths.get(robot)
+                if xy is None or len(xy) < 2:
+                    continue
+                rev = _retrace(xy, self.driver.get(robot, {}))
+                rev[:, 2] = goal[2]
+                self.pending[robot] = ('send', rev, goal)
+            self.set_deadline(self.p.service_timeout_s)
+            self.wait = self.wait_drive
+            self.log('drive back along the last paths: ' + ', '.join(self.pending))
+            return
         for robot, goal in a.goals.items():
             e = self.est.get(robot)
             if e is not None and robot not in self.stale and \
@@ -247,17 +279,21 @@ class CoordinatorNode(Node):
         done = True
         for robot, entry in list(self.pending.items()):
             kind = entry[0]
-            if kind == 'plan':
-                fut, goal = entry[1], entry[2]
-                if not fut.done():
-                    done = False
-                    continue
-                path = fut.result().plan
-                xy = path_from_msg(path) if len(path.poses) else np.zeros((0, 3))
+            if kind in ('plan', 'send'):
+                if kind == 'plan':
+                    fut, goal = entry[1], entry[2]
+                    if not fut.done():
+                        done = False
+                        continue
+                    path = fut.result().plan
+                    xy = path_from_msg(path) if len(path.poses) else np.zeros((0, 3))
+                else:
+                    xy, goal = entry[1], entry[2]
                 if xy.shape[0] == 0:
                     self.failure(f'no safe path for {robot} to ({goal[0]:.2f}, {goal[1]:.2f})',
                                  robot=robot)
                     return False
+                self.last_paths[robot] = xy
                 self.goal_seq += 1
                 stamp = self.get_clock().now().nanoseconds + self.goal_seq
                 msg = path_to_msg(xy, frame_id=self.p.map_frame, stamp=stamp)
@@ -428,9 +464,9 @@ class CoordinatorNode(Node):
         self.queue = []
         kids = {r: g for r, g in back.items() if r != self.parent}
         if kids:
-            self.queue += [Drive(kids, -1), Measure('points', -1)]
+            self.queue += [Drive(kids, -2), Measure('points', -1)]
         if self.parent in back:
-            self.queue += [Drive({self.parent: back[self.parent]}, -1),
+            self.queue += [Drive({self.parent: back[self.parent]}, -2),
                            Measure('resection', -1)]
         if self.queue:
             self.phase = 'running'
