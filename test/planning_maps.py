@@ -113,6 +113,30 @@ def reveal(truth: GridMap, xy, range_m: float = 20.0, known: GridMap | None = No
     return truth.copy(base)
 
 
+def place_children(known: GridMap, start_xy, n: int = 2, lo_m: float = 1.5, hi_m: float = 3.0,
+                   sep_m: float = 1.5, robot_radius_m: float = 0.3) -> np.ndarray:
+    """(n, 2) child positions (m) next to a parent at `start_xy` on the map `known`:
+    traversable cells reachable from the start at lo_m..hi_m from it, greedily by largest
+    clearance, at least sep_m apart. ValueError when there is no room."""
+    from cps_planner.core.maps import analyze, MapParams
+
+    ana = analyze(known, MapParams(robot_radius_m=robot_radius_m), crop=True)
+    i, j = ana.grid.world_to_cell(*start_xy)
+    jj, ii = np.nonzero(ana.reachable_from(int(i), int(j)))
+    x, y = ana.grid.cell_to_world(ii, jj)
+    d = np.hypot(x - start_xy[0], y - start_xy[1])
+    ring = np.flatnonzero((d >= lo_m) & (d <= hi_m))
+    xy = np.stack([x[ring], y[ring]], axis=1)
+    clear = ana.clearance_m[jj[ring], ii[ring]]
+    out = []
+    for k in np.argsort(-clear, kind='stable'):
+        if all(np.hypot(*(xy[k] - q)) >= sep_m for q in out):
+            out.append(xy[k])
+        if len(out) == n:
+            return np.array(out)
+    raise ValueError(f'start_xy {tuple(start_xy)}: no room for {n} children within {hi_m} m')
+
+
 def mask_outside(grid: GridMap, box) -> GridMap:
     """A copy of `grid` with every cell whose centre lies outside box (x0, y0, x1, y1) metres
     set to unknown (-1)."""

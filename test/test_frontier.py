@@ -7,8 +7,9 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from cps_msgs_py.grid import GridMap
-from cps_planner.core.frontier import border_cells, find_frontier, FrontierParams, label8
-from cps_planner.core.maps import analyze
+from cps_planner.core.frontier import (
+    border_cells, find_frontier, FrontierParams, label8, square_band)
+from cps_planner.core.maps import analyze, dilate_box
 import planning_maps as pm
 
 
@@ -154,3 +155,25 @@ def test_sparse_labels_equal_ndimage_labels(seed, density):
     got, n = label8(m)
     assert n == n_ref and np.array_equal(got, ref)
     assert label8(np.zeros((4, 5), bool))[1] == 0
+
+
+@pytest.mark.parametrize('seed, r', [(0, 1), (1, 4), (2, 15)])
+def test_square_band_equals_the_dense_box_dilation(seed, r):
+    m = np.random.default_rng(seed).random((120, 157)) < 0.004
+    m[0, 0] = m[-1, -1] = m[60, 0] = True             # edges and corners clip the band
+    got = square_band(np.flatnonzero(m), m.shape, r)
+    assert np.array_equal(got, np.flatnonzero(dilate_box(m, r, r)))
+
+
+def test_sparse_band_gives_the_same_candidates(monkeypatch):
+    from cps_planner.core import frontier
+
+    truth = pm.room_with_door()
+    known = pm.reveal(truth, truth.meta['start_xy'], range_m=10.0)
+    a, reach = _setup(known, truth.meta['start_xy'])
+    dense = find_frontier(a, reach, seed=4)
+    monkeypatch.setattr(frontier, 'SPARSE_BAND_ABOVE_CELLS', 0)
+    sparse = find_frontier(a, reach, seed=4)
+    assert dense.candidates_ij.shape[0] > 0
+    assert np.array_equal(dense.samples_ij, sparse.samples_ij)
+    assert np.array_equal(dense.candidates_ij, sparse.candidates_ij)

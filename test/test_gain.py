@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from cps_msgs_py.grid import GridMap
-from cps_planner.core.gain import count_visible, expected_new_cells, GainParams, visible_mask
+from cps_planner.core.gain import (
+    _groups, count_visible, expected_new_cells, GainParams, visible_mask)
 from cps_planner.core.maps import analyze
 import planning_maps as pm
 
@@ -161,3 +162,21 @@ def test_stride_two_close_to_exact_on_real_maps(path):
     assert big.any()
     assert np.all(np.abs(s2[big] - s1[big]) <= 0.03 * s1[big])
     assert np.all(np.abs(s2 - s1) <= 0.03 * s1 + 60)
+
+
+def test_far_apart_candidates_get_their_own_windows_and_the_same_s():
+    # a 150 m x 150 m grid, known only in two rooms far apart with a few walls
+    d = np.full((1500, 1500), -1, np.int8)
+    d[100:300, 100:300] = 0
+    d[1200:1400, 1150:1350] = 0
+    d[150:250, 200] = 100
+    d[1300, 1200:1300] = 100
+    a = analyze(GridMap(data=d, resolution=0.1), crop=True)
+    cells = np.array([[1, 1], [50, 60], [1080, 1120], [1100, 1130]]) + [60, 60]
+    cells = cells - [a.box.i0, a.box.j0]
+    src = cells + [a.box.i0, a.box.j0]
+    groups = _groups(src, 203, d.shape)
+    assert sorted(map(sorted, (g.tolist() for g in groups))) == [[0, 1], [2, 3]]
+    together = expected_new_cells(a, cells).new_cells
+    alone = [expected_new_cells(a, cells[k:k + 1]).new_cells[0] for k in range(4)]
+    assert np.array_equal(together, alone) and (together > 0).all()

@@ -227,3 +227,22 @@ def test_visible_cells_include_the_cell_each_ray_hits_at_any_slant():
     r = GridRayCaster(wall).cast_fans([o], n, rc)[0]
     seen = visible_cells(wall.shape, o, r, rc, include_hit=True).mask(wall.shape)
     assert seen[20:70, 80].all() and (seen & wall).sum() == 50
+
+
+def test_strided_region_is_the_full_region_on_the_lattice_plus_included_cells():
+    a = analyze(pm.room_with_door())
+    vis = VisibilityParams(max_range_m=12.0)
+    p, t = np.array([7.0, 10.0]), np.array([16.0, 10.0])
+    full = and_region(a, p, t, vis)
+    kids = np.array([[8.15, 11.05], [20.0, 4.0]])       # one in the region, off the lattice
+    sight = sight_map(a, vis)
+    comps = components(a)
+    reg = visibility._and_region(sight, comps, p, t, vis, None, 2, kids)
+    assert reg.stride == 2
+    lattice = full.mask & (np.arange(a.grid.height)[:, None] % 2 == 0) & \
+        (np.arange(a.grid.width)[None, :] % 2 == 0)
+    i, j = a.grid.world_to_cell(kids[0, 0], kids[0, 1])
+    assert full.mask[j, i] and (i % 2 or j % 2)
+    lattice[j, i] = True
+    assert np.array_equal(reg.mask, lattice) and reg.count == lattice.sum()
+    assert 0.2 * full.count < reg.count < 0.3 * full.count

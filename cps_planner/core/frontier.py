@@ -11,6 +11,9 @@ the border fragments that have band points (so two distant fragments never share
 centroid). (4) Each centroid snapped to its cluster's band point nearest to it: a valid cell
 (reachable, clearance >= robot radius) inside the band even when the cluster is bent.
 
+The border fragments are labelled as a graph over the border cells only (`label8`, the
+same labels as `ndimage.label`): the cost follows the border, not the map.
+
 Lengths in metres; cells (i, j) = (column, row) of the analysis grid. No rclpy.
 """
 from __future__ import annotations
@@ -52,15 +55,14 @@ class FrontierParams:
 class Frontier:
     """Borders and candidate cells of one analysis grid.
 
-    `border` (h, w): kept border cells; `walls` (h, w): occupied cells next to known free
-    (computed on first use); `fragment_labels` (h, w) int: 8-connected border fragment of each cell (0 none, dropped
-    fragments included); `samples_ij` (N, 2) band points (cells), `sample_cluster` (N,);
-    `centroids_uv` (k, 2) K-means centroids (continuous cell coordinates); `candidates_ij`
-    (K, 2) snapped, unique candidate cells (K <= k).
+    `border` (h, w): kept border cells; `walls` (h, w): occupied cells next to known free;
+    `fragment_labels` (h, w) int: 8-connected border fragment of each cell (0 none, dropped
+    fragments included) (both computed on first use); `samples_ij` (N, 2) band points
+    (cells), `sample_cluster` (N,); `centroids_uv` (k, 2) K-means centroids (continuous cell
+    coordinates); `candidates_ij` (K, 2) snapped, unique candidate cells (K <= k).
     """
 
     border: np.ndarray
-    fragment_labels: np.ndarray
     n_fragments: int
     n_fragments_kept: int
     border_length_m: float
@@ -71,6 +73,7 @@ class Frontier:
     candidates_ij: np.ndarray
     k: int
     analysis: MapAnalysis | None = field(default=None, repr=False, compare=False)
+    fragments: tuple = field(default=(), repr=False, compare=False)   # (flat index, label)
 
     @property
     def empty(self) -> bool:
@@ -81,6 +84,11 @@ class Frontier:
         """(h, w) occupied cells 4-adjacent to known free cells (the paper's red lines)."""
         a = self.analysis
         return a.occupied & neighbours4(a.free)
+
+    @cached_property
+    def fragment_labels(self) -> np.ndarray:
+        """(h, w) int32 fragment of each raw border cell (from 1; 0 elsewhere)."""
+        return _label_image(self.border.shape, *self.fragments)
 
 
 def neighbours4(mask: np.ndarray) -> np.ndarray:
@@ -93,17 +101,16 @@ def neighbours4(mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def label8(mask: np.ndarray):
-    """(labels (h, w) int32, n) of the 8-connected components of `mask`, numbered from 1 in
-    raster order of their first cell, as `ndimage.label(mask, np.ones((3, 3)))`, for sparse
-    masks: a graph over the True cells only (4 forward neighbours by binary search in
-    their sorted flat indices, `csgraph.connected_components`), so the cost follows the
-    number of True cells, plus one scan for them."""
-    h, w = mask.shape
+def _label_sparse(mask: np.ndarray):
+    """(flat indices of the True cells of `mask` (sorted), their 8-connected component
+    (0-based, numbered in raster order of each component's first cell), count): a graph
+    over the True cells only (4 forward neighbours by binary search in their sorted flat
+    indices, `csgraph.connected_components`): the cost follows the True cells, plus one scan
+    for them."""
+    w = mask.shape[1]
     idx = np.flatnonzero(mask)
-    out = np.zeros((h, w), np.int32)
     if idx.size == 0:
-        return out, 0
+        return idx, np.zeros(0, np.int32), 0
     col = idx % w
     ea, eb = [], []
     for off, dc in ((1, 1), (w - 1, -1), (w, 0), (w + 1, 1)):    # E, SW, S, SE
@@ -115,32 +122,79 @@ def label8(mask: np.ndarray):
     a, b = np.concatenate(ea), np.concatenate(eb)
     g = sparse.csr_matrix((np.ones(a.size, np.int8), (a, b)), shape=(idx.size, idx.size))
     n, lab = csgraph.connected_components(g, directed=True, connection='weak')
+    return idx, lab.astype(np.int32), int(n)
+
+
+def label8(mask: np.ndarray):
+    """(labels (h, w) int32, n) of the 8-connected components of `mask`, numbered from 1 in
+    raster order of their first cell: `ndimage.label(mask, np.ones((3, 3)))` for sparse
+    masks (see `_label_sparse`)."""
+    idx, lab, n = _label_sparse(mask)
+    out = np.zeros(mask.shape, np.int32)
     out.ravel()[idx] = lab + 1
-    return out, int(n)
+    return out, n
 
 
 def _fragments(analysis: MapAnalysis, min_fragment_m: float):
-    """(border, fragment_labels, fragment_length_m, keep): see `border_cells`."""
-    raw = analysis.free & neighbours4(analysis.unknown)
-    labels, n = label8(raw)
-    idx = np.flatnonzero(labels)
-    lab = labels.ravel()[idx]
+    """(border, (flat indices, fragment label from 1) of the raw border cells, fragment
+    count, fragment_length_m, keep): see `border_cells`. No grid-sized label image."""
+    raw = neighbours4(analysis.unknown)
+    raw &= analysis.free
+    idx, lab, n = _label_sparse(raw)
+    lab = lab + 1
     length = np.bincount(lab, minlength=n + 1).astype(float) * analysis.resolution
     length[0] = 0.0
     keep = length >= min_fragment_m
     keep[0] = False
-    border = np.zeros(raw.shape, bool)
-    border.ravel()[idx[keep[lab]]] = True
-    return border, labels, length, keep
+    border = raw
+    drop = idx[~keep[lab]]
+    if drop.size:
+        border.ravel()[drop] = False
+    return border, (idx, lab), n, length, keep
+
+
+def _label_image(shape, idx, lab) -> np.ndarray:
+    out = np.zeros(shape, np.int32)
+    out.ravel()[idx] = lab
+    return out
 
 
 def border_cells(analysis: MapAnalysis, min_fragment_m: float = 0.5):
     """(border, walls, fragment_labels, fragment_length_m, keep) of `analysis`: raw border
     cells with their 8-connected fragments, each fragment's length (cells x resolution) and
     whether it is kept (length >= `min_fragment_m`); `border` holds the kept cells only."""
-    border, labels, length, keep = _fragments(analysis, min_fragment_m)
+    border, (idx, lab), _, length, keep = _fragments(analysis, min_fragment_m)
     walls = analysis.occupied & neighbours4(analysis.free)
-    return border, walls, labels, length, keep
+    return border, walls, _label_image(border.shape, idx, lab), length, keep
+
+
+SPARSE_BAND_ABOVE_CELLS = 2_000_000     # larger grids: the band from the border cells alone
+
+
+def square_band(flat_idx: np.ndarray, shape, r: int) -> np.ndarray:
+    """Sorted flat indices of the cells within Chebyshev distance `r` of the cells
+    `flat_idx` (sorted) of a grid of `shape`: `np.flatnonzero(dilate_box(mask, r, r))`
+    from the mask's cells alone (row intervals, merged), for sparse masks on large grids."""
+    h, w = shape
+    j, i = np.divmod(np.asarray(flat_idx, dtype=np.int64), w)
+    dj = np.arange(-r, r + 1)
+    rows = (j[None, :] + dj[:, None]).ravel()           # offset-major: sorted runs
+    lo = np.tile(np.maximum(i - r, 0), dj.size)
+    hi = np.tile(np.minimum(i + r, w - 1), dj.size)
+    ok = (rows >= 0) & (rows < h)
+    rows, lo, hi = rows[ok], lo[ok], hi[ok]
+    order = np.argsort(rows * (w + 1) + lo, kind='stable')
+    rows, lo, hi = rows[order], lo[order], hi[order]
+    # merge overlapping or touching intervals of each row: running maximum of the ends
+    key_hi = np.maximum.accumulate(rows * (w + 1) + hi)
+    new = np.ones(rows.size, bool)
+    new[1:] = rows[1:] * (w + 1) + lo[1:] > key_hi[:-1] + 1
+    starts = np.flatnonzero(new)
+    ends = np.append(starts[1:], rows.size) - 1
+    s_flat = rows[starts] * w + lo[starts]
+    e_flat = key_hi[ends] - rows[ends] * (w + 1) + rows[ends] * w      # inclusive
+    n = e_flat - s_flat + 1
+    return np.repeat(s_flat - np.cumsum(n) + n, n) + np.arange(int(n.sum()))
 
 
 def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
@@ -151,7 +205,7 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
 
     p = params or FrontierParams()
     res = analysis.resolution
-    border, labels, length, keep = _fragments(analysis, p.min_fragment_m)
+    border, fragments, _, length, keep = _fragments(analysis, p.min_fragment_m)
     n_frag = int(length.size - 1)
     n_kept = int(keep.sum())
     border_len = float(length[keep].sum())
@@ -159,18 +213,24 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
 
     def result(samples=none, clusters=np.zeros(0, np.int64), cents=np.zeros((0, 2)),
                cands=none, k=0, used=0.0):
-        return Frontier(border=border, fragment_labels=labels, n_fragments=n_frag,
+        return Frontier(border=border, n_fragments=n_frag,
                         n_fragments_kept=n_kept, border_length_m=border_len,
                         clustered_length_m=used, samples_ij=samples, sample_cluster=clusters,
-                        centroids_uv=cents, candidates_ij=cands, k=k, analysis=analysis)
+                        centroids_uv=cents, candidates_ij=cands, k=k, analysis=analysis,
+                        fragments=fragments)
 
     if n_kept == 0:
         return result()
     band_cells = p.band_m / res
     r = int(math.ceil(band_cells))
     # square superset of the band (separable maximum), then an exact distance check
-    square = dilate_box(border, r, r)
-    flat = np.flatnonzero(square & reachable)
+    fidx, flab = fragments
+    kept = keep[flab]
+    if border.size <= SPARSE_BAND_ABOVE_CELLS:
+        flat = np.flatnonzero(dilate_box(border, r, r) & reachable)
+    else:
+        flat = square_band(fidx[kept], border.shape, r)
+        flat = flat[reachable.ravel()[flat]]
     jj, ii = np.divmod(flat, border.shape[1])
     if ii.size == 0:
         return result()
@@ -178,14 +238,14 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     m = min(ii.size, 2 * p.n_samples)
     pick = rng.choice(ii.size, size=m, replace=False) if m < ii.size else rng.permutation(m)
     s_ij = np.stack([ii[pick], jj[pick]], axis=1)
-    bj, bi = np.divmod(np.flatnonzero(border), border.shape[1])
+    bj, bi = np.divmod(fidx[kept], border.shape[1])
     tree = cKDTree(np.stack([bi, bj], axis=1).astype(float))
     dist, idx = tree.query(s_ij.astype(float), k=1, distance_upper_bound=band_cells)
     ok = dist < band_cells
     s_ij, idx = s_ij[ok][:p.n_samples], idx[ok][:p.n_samples]
     if s_ij.shape[0] == 0:
         return result()
-    frag = unique_ints(labels[bj[idx], bi[idx]])
+    frag = unique_ints(flab[kept][idx])
     used = float(length[frag].sum())
     k = max(frag.size, int(round(used / p.cluster_length_m)))
     k = int(min(max(k, 1), p.k_max, s_ij.shape[0]))

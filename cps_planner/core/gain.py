@@ -9,11 +9,14 @@ lies within the free range of the ray nearest in angle (the convention of
 `raycast2d.visible_cells` with `include_hit=False`).
 
 Counting is vectorised over candidates x cells with one precomputed disc template of
-offsets, distances and ray bins. With `stride` s > 1 the plane around each candidate is tiled
-by s x s blocks; a block counts its unknown cells when its centre is visible. Stride 1 is the
-exact per-cell count; stride 2 (default, half the rays) was ~2.5x faster on a mid-campaign
-800 x 600 map (16 candidates: 9-12 ms against 22-29 ms) and within 1.5 % of stride 1 for
-S > 2000 cells, within ~200 cells below that.
+offsets, distances and ray bins, sorted by (ray bin, distance): the blocks a ray sees are a
+prefix of its bin, found by one binary search per ray over running sums of the block
+counts. With `stride` s > 1 the plane around each candidate is tiled by s x s blocks; a
+block counts its unknown cells when its centre is visible. Stride 1 is the exact per-cell
+count; stride 2 (default, half the rays) is within 1.5 % of stride 1 for S > 2000 cells
+(p95 1.0 % over a 12-state default-campus exploration, same Eq. 1 target in every state)
+at about half the time. Candidates far apart on a large map get separate windows
+(`_groups`), so the cost follows the candidates, not the map.
 
 Units: ranges in cells unless a name says `_m`; cells (i, j) = (column, row). No rclpy.
 """
@@ -77,6 +80,21 @@ def _template(range_cells: float, n_rays: int, stride: int):
     return dj[order], di[order], dist[order].astype(np.float32), bins[order].astype(np.int32)
 
 
+@lru_cache(maxsize=16)
+def _bin_template(range_cells: float, n_rays: int, stride: int):
+    """`_template` sorted by (ray bin, distance): anchor offsets (dj, di), the search keys
+    bin * 1024 + distance (exact in float64: bins < 2^20, float32 distances < 1024) and
+    the first entry of each bin (n_rays + 1). Within a bin the visible blocks are a prefix
+    (those no farther than the ray's free range)."""
+    dj, di, dist, bins = _template(range_cells, n_rays, stride)
+    if dist.size and float(dist.max()) >= 1024.0:
+        raise ValueError(f'range_cells {range_cells} too large for the bin keys (< 1024)')
+    order = np.lexsort((dist, bins))
+    key = bins[order].astype(np.float64) * 1024.0 + dist[order].astype(np.float64)
+    starts = np.searchsorted(bins[order], np.arange(n_rays + 1))
+    return dj[order], di[order], key, starts
+
+
 def block_sums(mask: np.ndarray, s: int) -> np.ndarray:
     """out[j, i] = number of True cells of `mask` in [j, j+s) x [i, i+s) (zero beyond)."""
     m = mask.astype(np.uint8)
@@ -106,7 +124,7 @@ def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells
     if k == 0:
         return np.zeros(0), np.zeros((0, n_rays)), n_rays
     ranges = GridRayCaster(blocked).cast_fans(cells + 0.5, n_rays, range_cells)
-    dj, di, dist, bins = _template(float(range_cells), int(n_rays), s)
+    dj, di, key, starts = _bin_template(float(range_cells), int(n_rays), s)
     # block sums over zero margins just wide enough for every disc: no bounds checks
     h, w = np.shape(weight)
     lo = np.maximum(0, -(cells.min(axis=0) + [di.min(), dj.min()]))
@@ -117,10 +135,14 @@ def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells
     wsum = block_sums(weight, s)
     w = wsum.shape[1]
     c = cells + lo
-    flat = (c[:, 1:2] * w + c[:, 0:1]) + (dj * w + di)[None, :]
-    vals = wsum.ravel()[flat]
-    visible = dist[None, :] <= ranges[:, bins]
-    counts = (vals * visible).sum(axis=1, dtype=np.int64).astype(float)
+    # per candidate: block counts in (bin, distance) order, their running sums, and per ray
+    # the prefix of its bin no farther than its free range (one binary search per ray)
+    vals = wsum.ravel()[(c[:, 1] * w + c[:, 0])[:, None] + (dj * w + di)[None, :]]
+    cs = np.zeros((k, vals.shape[1] + 1), np.int32)
+    np.cumsum(vals, axis=1, out=cs[:, 1:])
+    q = np.arange(n_rays) * 1024.0 + ranges
+    pos = np.searchsorted(key, q.ravel(), side='right').reshape(q.shape)
+    counts = (np.take_along_axis(cs, pos, 1) - cs[:, starts[:-1]]).sum(axis=1).astype(float)
     return counts, ranges, n_rays
 
 

@@ -5,11 +5,18 @@ blocks. factor 1 is the plain fine-grid 8-connected Dijkstra (the reference). fa
 default): one node per non-empty block at the block centre (a 2 x 2 block's cells are always
 8-connected), joined to a neighbouring block when some pair of their cells are
 8-neighbours, lengths 2 and 2*sqrt(2) cells: 4x fewer nodes and exactly the fine grid's
-topology (no leak through a thin wall, no narrow passage lost). factor >= 3 (only for huge
-known areas, `auto_factor`): one node per 8-connected component inside each block, at the
-mean of its cells, joined the same way (topology kept, coarser distances). The start and a
-queried cell are joined to the nodes within `rings` graph hops by straight segments, and
-the best of those is used.
+topology (no leak through a thin wall, no narrow passage lost). factor >= 3 (large known
+areas, `auto_factor`): one node per 8-connected component inside each block, at the mean of
+its cells, joined the same way (topology kept, coarser distances); blocks whose cells are
+all traversable are one node each without any labelling, only the partly filled blocks
+along walls are labelled (as one stack), so the build follows the border and the node
+count, not the area. The start and a queried cell are joined to the nodes within `rings`
+graph hops by straight segments, and the best of those is used.
+
+Factors 3 and 4 against factor 1 on the six shared maps (same units as below): p95 <= 1.3
+and <= 2.1, max <= 2.1 and <= 2.9; on a late default-campus state (317 k reachable cells)
+factor 4 (20.5 k nodes instead of 80 k) is within 0.26 m of factor 2 at p95 in about a
+third of the time, factor 3 in about two thirds.
 
 Accuracy of factor 2 against factor 1, over every reachable cell of the six shared maps from
 two starts each, in units of "one cell plus one cell per 10 m of path": 100 % within on four
@@ -27,7 +34,7 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from cps_planner.core.maps import unique_ints
+from cps_planner.core.maps import nonzero2, unique_ints
 
 
 class GeodesicError(ValueError):
@@ -41,8 +48,8 @@ class GeodesicError(ValueError):
 
 def auto_factor(n_traversable: int, max_nodes: int = 120_000) -> int:
     """Block factor for `n_traversable` cells: 2 while that keeps at most `max_nodes` graph
-    nodes (the accurate, fast one-node-per-block graph), else the smallest factor >= 3 with
-    about `max_nodes` nodes (labelled blocks; coarser and slower per cell)."""
+    nodes (the accurate one-node-per-block graph), else the smallest factor >= 3 with about
+    `max_nodes` nodes (labelled blocks; coarser)."""
     n = max(int(n_traversable), 1)
     if n <= 4 * max_nodes:
         return 2
@@ -63,9 +70,10 @@ class GeodesicField:
     `mask` (h, w): the fine traversable cells; `ids` (h/f, w/f) node of each block for
     factor <= 2 (one node per non-empty block), for factor >= 3 the node of each full block
     (-1 for the others), with `part_index` (h/f, w/f) the index of a partly filled block
-    into `part_nodes` (P, f, f), the node of each of its cells; `node_uv` (n, 2): node positions in continuous cell coordinates (u, v);
-    `dist_m` (n,): node distances from the start (inf where unreachable); `graph`: the
-    symmetric node graph (edge lengths in metres).
+    into `part_nodes` (P, f, f), the node of each of its cells; `node_uv` (n, 2): node
+    positions in continuous cell coordinates (u, v); `dist_m` (n,): node distances from the
+    start (inf where unreachable); `graph`: the symmetric node graph (edge lengths in
+    metres).
     """
 
     factor: int
@@ -234,11 +242,11 @@ def _labelled_blocks(t: np.ndarray, f: int):
     cnt = _block_counts(t, f)
     full = cnt == f * f
     part = (cnt > 0) & ~full
-    fj, fi = np.nonzero(full)
+    fj, fi = nonzero2(full)
     n_full = fj.size
     block_node = np.full((hb, wb), -1, np.int64)
     block_node[fj, fi] = np.arange(n_full)
-    pj, pi = np.nonzero(part)
+    pj, pi = nonzero2(part)
     part_index = np.full((hb, wb), -1, np.int64)
     part_index[pj, pi] = np.arange(pj.size)
     # the partial blocks' cells as a (P, f, f) stack, labelled plane by plane
@@ -281,35 +289,37 @@ def _labelled_blocks(t: np.ndarray, f: int):
         return out
 
     nonempty = full | part
-    pa, pb = [], []
+    fa, fb = [], []     # edges between two full blocks: unique by construction
+    pa, pb = [], []     # cell pairs with a partial block: deduplicated below
     k = np.arange(f)
-    # side neighbours, east then south: one edge per pair of full blocks, cell pairs where
-    # a partial block takes part
-    for mine, theirs, dj, di in (('right', 'left', 0, 1), ('bottom', 'top', 1, 0)):
-        a_full, b_full = full[:hb - dj, :wb - di], full[dj:, di:]
-        a_ne, b_ne = nonempty[:hb - dj, :wb - di], nonempty[dj:, di:]
-        both = a_full & b_full
-        pa.append(block_node[:hb - dj, :wb - di][both])
-        pb.append(block_node[dj:, di:][both])
-        qj, qi = np.nonzero(a_ne & b_ne & ~both)
-        a = side(qj, qi, mine)
-        b = side(qj + dj, qi + di, theirs)
-        for da in (-1, 0, 1):              # cell k of one side and k + da of the other
-            ka = k[max(0, -da):f - max(0, da)]
-            pa.append(a[:, ka].ravel())
-            pb.append(b[:, ka + da].ravel())
-    # diagonal neighbours: the corner cells (south-east, south-west)
-    for di, ya, xa, yb, xb in ((1, f - 1, f - 1, 0, 0), (-1, f - 1, 0, 0, f - 1)):
+    # side neighbours (east, south) and corner neighbours (south-east, south-west)
+    for dj, di, mine, theirs in ((0, 1, 'right', 'left'), (1, 0, 'bottom', 'top'),
+                                 (1, 1, None, None), (1, -1, None, None)):
         lo, hi = max(0, -di), wb - max(0, di)
-        qj, qi = np.nonzero(nonempty[:-1, lo:hi] & nonempty[1:, lo + di:hi + di])
+        a_sl = (slice(0, hb - dj), slice(lo, hi))
+        b_sl = (slice(dj, hb), slice(lo + di, hi + di))
+        both = full[a_sl] & full[b_sl]
+        fa.append(block_node[a_sl][both])
+        fb.append(block_node[b_sl][both])
+        qj, qi = nonzero2(nonempty[a_sl] & nonempty[b_sl] & ~both)
         qi = qi + lo
-        pa.append(corner(qj, qi, ya, xa))
-        pb.append(corner(qj + 1, qi + di, yb, xb))
+        if mine is not None:
+            sa = side(qj, qi, mine)
+            sb = side(qj + dj, qi + di, theirs)
+            for da in (-1, 0, 1):          # cell k of one side and k + da of the other
+                ka = k[max(0, -da):f - max(0, da)]
+                pa.append(sa[:, ka].ravel())
+                pb.append(sb[:, ka + da].ravel())
+        else:                              # the two cells meeting at the blocks' corner
+            xa, xb = (f - 1, 0) if di == 1 else (0, f - 1)
+            pa.append(corner(qj, qi, f - 1, xa))
+            pb.append(corner(qj + 1, qi + di, 0, xb))
     a, b = np.concatenate(pa), np.concatenate(pb)
     ok = (a >= 0) & (b >= 0)
     a, b = a[ok], b[ok]
     key = unique_ints(np.minimum(a, b) * n + np.maximum(a, b))
-    return block_node, part_index, part_nodes, uv, key // n, key % n
+    return (block_node, part_index, part_nodes, uv, np.concatenate(fa + [key // n]),
+            np.concatenate(fb + [key % n]))
 
 
 def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int = 2,
@@ -352,9 +362,13 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
 
     if f >= 3:
         wgt = weight(ua, ub)
-        g0 = sparse.csr_matrix((np.concatenate([wgt, wgt]),
-                                (np.concatenate([ua, ub]), np.concatenate([ub, ua]))),
-                               shape=(n, n))
+        # the symmetric CSR straight from the (unique) edge list: rows sorted, no duplicates
+        rows = np.concatenate([ua, ub])
+        order = np.argsort(rows, kind='stable')
+        indptr = np.zeros(n + 1, np.int64)
+        np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+        g0 = sparse.csr_matrix((np.concatenate([wgt, wgt])[order],
+                                np.concatenate([ub, ua])[order], indptr), shape=(n, n))
     # virtual source n: joined to the start's node and its neighbours by straight segments
     nb = _ring(g0, sn, rings)
     sw = np.maximum(_dist(uv[nb, 0] - si - 0.5, uv[nb, 1] - sj - 0.5, metric) * resolution_m,

@@ -69,6 +69,12 @@ def unique_ints(a) -> np.ndarray:
     return k[keep]
 
 
+def nonzero2(mask: np.ndarray):
+    """(rows, cols) of the True cells of a 2-D mask in raster order: `np.nonzero` through
+    the flat indices, several times faster for sparse masks."""
+    return np.divmod(np.flatnonzero(mask), mask.shape[1])
+
+
 def known_box(grid: GridMap, margin_cells: int = CROP_MARGIN_CELLS) -> CropBox:
     """Bounding box of the known (>= 0) cells of `grid`, grown by `margin_cells` and clipped
     to the grid. An all-unknown grid gives an empty box at (0, 0)."""
@@ -93,12 +99,13 @@ def crop_grid(grid: GridMap, box: CropBox) -> GridMap:
         return grid
     c, s = math.cos(grid.origin_yaw), math.sin(grid.origin_yaw)
     du, dv = box.i0 * grid.resolution, box.j0 * grid.resolution
-    sub = grid.data[box.slices]
-    out = GridMap(data=sub, resolution=grid.resolution,
-                  origin_x=grid.origin_x + c * du - s * dv,
-                  origin_y=grid.origin_y + s * du + c * dv, origin_yaw=grid.origin_yaw,
-                  frame_id=grid.frame_id, stamp_ns=grid.stamp_ns)
-    out.meta.update(grid.meta)
+    # a window of a validated grid: built without `GridMap.validate`, whose value scan
+    # costs more than the whole crop on a large map (the view shares the cells)
+    out = GridMap.__new__(GridMap)
+    out.__dict__.update(data=grid.data[box.slices], resolution=grid.resolution,
+                        origin_x=grid.origin_x + c * du - s * dv,
+                        origin_y=grid.origin_y + s * du + c * dv, origin_yaw=grid.origin_yaw,
+                        frame_id=grid.frame_id, stamp_ns=grid.stamp_ns, meta=dict(grid.meta))
     return out
 
 
@@ -108,41 +115,52 @@ def _slices(ndim: int, axis: int, lo, hi) -> tuple:
     return tuple(s)
 
 
-def dilate_axis(m: np.ndarray, r: int, axis: int) -> np.ndarray:
-    """OR over the centred window [k - r, k + r] along `axis` (nothing beyond the ends), as a
-    new array. In-place shifted ORs on slices (no transposes, whose copies cost more than
-    the ORs): 2 r passes for r <= 4, else windows doubling in O(log r) passes."""
+def dilate_axis(m: np.ndarray, r: int, axis: int, out: np.ndarray | None = None,
+                scratch: np.ndarray | None = None) -> np.ndarray:
+    """OR over the centred window [k - r, k + r] along `axis` (nothing beyond the ends),
+    written into `out` (a new array by default; must not be `m`). In-place shifted ORs on
+    slices (no transposes, whose copies cost more than the ORs): 2 r passes for r <= 4,
+    else windows doubling in O(log r) passes between two buffers (`out` and `scratch`, both
+    of m's shape). Fresh grid-sized arrays cost more than the ORs themselves on a loaded
+    machine (page faults), hence the reusable buffers."""
     m = np.asarray(m, dtype=bool)
     n = m.shape[axis]
     r = int(min(r, n))
+    out = np.empty_like(m) if out is None else out
     if r <= 0:
-        return m.copy()
+        np.copyto(out, m)
+        return out
 
     def sl(lo, hi):
         return _slices(m.ndim, axis, lo, hi)
 
     if r <= 4:
-        out = m.copy()
+        np.copyto(out, m)
         for k in range(1, min(r, n - 1) + 1):
             out[sl(k, None)] |= m[sl(None, n - k)]
             out[sl(None, n - k)] |= m[sl(k, None)]
         return out
     width = 2 * r + 1
-    win, cur = m, 1  # win[k] = OR of m[k : k + cur]
+    bufs = [out, np.empty_like(m) if scratch is None else scratch]
+    win, cur, nxt_i = m, 1, 1  # win[k] = OR of m[k : k + cur]
     while cur < width:
         step = min(cur, width - cur)
-        nxt = win.copy()
+        nxt = bufs[nxt_i]
+        np.copyto(nxt, win)
         if step < n:
             nxt[sl(None, n - step)] |= win[sl(step, None)]
-        win, cur = nxt, cur + step
-    out = np.empty_like(m)
+        win, cur, nxt_i = nxt, cur + step, 1 - nxt_i
+    # shift by r into the other buffer: out[k] = win[k - r]
+    res = bufs[nxt_i]
     if r < n:
-        out[sl(r, None)] = win[sl(None, n - r)]
+        res[sl(r, None)] = win[sl(None, n - r)]
     # the first r entries see a window cut by the start: prefix ORs up to k + r
     head = min(r, n)
     pre = np.logical_or.accumulate(m[sl(None, min(2 * r, n))], axis=axis)
     idx = np.minimum(np.arange(head) + r, pre.shape[axis] - 1)
-    out[sl(None, head)] = np.take(pre, idx, axis=axis)
+    res[sl(None, head)] = np.take(pre, idx, axis=axis)
+    if res is not out:
+        np.copyto(out, res)
     return out
 
 
@@ -150,10 +168,12 @@ def dilate_box(mask: np.ndarray, ry: int, rx: int) -> np.ndarray:
     """Cells within a (2 ry + 1) x (2 rx + 1) box of a True cell of `mask` (beyond the
     array: False): `dilate_axis` along each axis."""
     out = np.asarray(mask, dtype=bool)
+    bufs = [np.empty_like(out) for _ in range(2 if max(ry, rx) <= 4 else 3)]
     if ry > 0:
-        out = dilate_axis(out, int(ry), 0)
+        out = dilate_axis(out, int(ry), 0, out=bufs[0], scratch=bufs[-1])
     if rx > 0:
-        out = dilate_axis(out, int(rx), 1)
+        out = dilate_axis(out, int(rx), 1, out=bufs[1] if out is bufs[0] else bufs[0],
+                          scratch=bufs[-1])
     return out
 
 
@@ -170,17 +190,17 @@ def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
     inside = (a[:, None] ** 2 + a[None, :] ** 2) < d2_limit   # [a, b]
     # half height b(a) of the disc column at horizontal offset a (inside[a, 0] is True)
     b = r - np.argmax(inside[:, ::-1], axis=1)
-    out = None
+    out = np.zeros(mask.shape, dtype=bool)
+    box = np.empty_like(mask)
+    col_bufs = [np.empty_like(mask), np.empty_like(mask)]
     cols, done = mask, 0
     for bb in np.unique(b)[::-1]:              # tallest box first: narrowest columns
         aa = int(a[b == bb].max())  # widest column offset with that half height
-        cols = dilate_axis(cols, aa - done, 1) if aa > done else cols
+        if aa > done:
+            dst = col_bufs[1] if cols is col_bufs[0] else col_bufs[0]
+            cols = dilate_axis(cols, aa - done, 1, out=dst)
         done = aa
-        box = dilate_axis(cols, int(bb), 0) if bb > 0 else cols
-        if out is None:
-            out = box.copy() if box is cols else box
-        else:
-            out |= box
+        out |= dilate_axis(cols, int(bb), 0, out=box) if bb > 0 else cols
     return out
 
 
@@ -322,7 +342,9 @@ def traversable_mask(free: np.ndarray, obstacle: np.ndarray, resolution: float,
     d2 = np.arange(int(math.ceil(rho + 2)) ** 2 + 1)
     blocks = np.sqrt(d2) * resolution - 0.5 * resolution < robot_radius_m
     d2_limit = int(np.argmin(blocks))
-    return free & ~disc_dilation(obstacle, d2_limit)
+    blocked = disc_dilation(obstacle, d2_limit)
+    np.greater(free, blocked, out=blocked)        # free and not blocked, in place
+    return blocked
 
 
 def analyze(grid: GridMap, params: MapParams | None = None, crop: bool = False) -> MapAnalysis:
@@ -335,11 +357,16 @@ def analyze(grid: GridMap, params: MapParams | None = None, crop: bool = False) 
     params = params or MapParams()
     box = known_box(grid) if crop else None
     g = crop_grid(grid, box) if box is not None else grid
-    d = g.data
+    d = np.ascontiguousarray(g.data)     # a crop is a strided view: one copy, then fast ops
     unknown = d < 0
     occupied = d >= params.occupied_thresh
-    free = (d >= 0) & (d <= params.free_thresh)
-    obstacle = occupied | unknown if params.unknown_is_obstacle else occupied
+    # int8 seen as uint8: the unknown -1 becomes 255, so one comparison per mask
+    u = d.view(np.uint8)
+    free = u <= params.free_thresh if params.free_thresh >= 0 else np.zeros(d.shape, bool)
+    if params.unknown_is_obstacle and 0 <= params.occupied_thresh <= 127:
+        obstacle = u >= params.occupied_thresh
+    else:
+        obstacle = occupied | unknown if params.unknown_is_obstacle else occupied
     traversable = traversable_mask(free, obstacle, g.resolution, params.robot_radius_m)
     out = MapAnalysis(grid=g, params=params, free=free, occupied=occupied, unknown=unknown,
                       traversable=traversable, box=box)

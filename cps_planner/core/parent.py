@@ -59,6 +59,7 @@ class ParentParams:
     min_travel_m: float = 0.1       # L is clamped to at least this (guards L = 0)
     geodesic_factor: int = 0        # block factor of the travel-distance graph; 0 = auto
     geodesic_max_nodes: int = 20_000  # auto factor: about this many graph nodes at most
+    # (L enters Eq. 1 only as alpha / L; accuracy of the coarse factors: geodesic.py)
     map: MapParams = field(default_factory=MapParams)
     frontier: FrontierParams = field(default_factory=FrontierParams)
     gain: GainParams = field(default_factory=GainParams)
@@ -232,6 +233,10 @@ class ParentPlanner:
             return finish('no reachable cell near the border')
         cands = fr.candidates_ij
         factor = p.geodesic_factor or auto_factor(int(reach.sum()), p.geodesic_max_nodes)
+        if not p.geodesic_factor and factor == 3:
+            # factor 4 builds and searches about twice as fast as 3; on the six shared
+            # maps its p95 error is <= 2.1 (factor 3: <= 1.3) cells + 1 % of the path
+            factor = 4
         geo = geodesic(reach, start, ana.resolution, factor=int(factor))
         travel = geo.at(cands[:, 0], cands[:, 1])
         lap('geodesic')

@@ -37,7 +37,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import Delaunay, QhullError
 
-from cps_planner.core.maps import MapAnalysis, unique_ints
+from cps_planner.core.maps import MapAnalysis, nonzero2, unique_ints
 from cps_planner.core.raycast2d import GridRayCaster
 from cps_planner.core.visibility import (
     cached_for, capped_clearance, check_xy, components, known_window, ms_since,
@@ -298,7 +298,7 @@ class SafePathPlanner:
         touch[:-1] |= fr[1:]
         touch[:, 1:] |= fr[:, :-1]
         touch[:, :-1] |= fr[:, 1:]
-        jj, ii = np.nonzero(obst & touch)            # padded window indices
+        jj, ii = nonzero2(obst & touch)              # padded window indices
         k = max(1, int(round(spacing_m / self.res)))
         if k > 1 and jj.size:
             ids = (jj // k) * ((obst.shape[1] // k) + 1) + ii // k
@@ -430,6 +430,17 @@ class SafePathPlanner:
         goal when it cannot be reached (or the start when it is not in free space)."""
         t0 = time.perf_counter()
         stages = {}
+        uv, n_head, n_tail, direct = self._plan_uv(start_xy, goal_xy, stages)
+        return self._result(uv, n_head, n_tail, direct, stages, t0)
+
+    def route_uv(self, start_xy, goal_xy) -> np.ndarray:
+        """The waypoints (N, 2) of `plan(start_xy, goal_xy)` in full-grid cell coordinates,
+        without its clearance report. Raises PathError as `plan`."""
+        return self._plan_uv(start_xy, goal_xy, {})[0]
+
+    def _plan_uv(self, start_xy, goal_xy, stages):
+        """(waypoints uv, leading escape points, trailing escape points, direct)."""
+        t0 = time.perf_counter()
         s_xy = check_xy('start_xy', start_xy)
         g_xy = check_xy('goal_xy', goal_xy)
         s_uv, s_eff, s_lab = self._anchor('start_xy', s_xy)
@@ -445,8 +456,7 @@ class SafePathPlanner:
         if margin is not None and self.segments_clear(
                 s_eff, g_eff, self.radius_m + margin)[0]:
             stages['direct_check_ms'] = ms_since(t1)
-            uv = np.array(head + [s_eff, g_eff] + tail)
-            return self._result(uv, len(head), len(tail), True, stages, t0)
+            return np.array(head + [s_eff, g_eff] + tail), len(head), len(tail), True
         stages['direct_check_ms'] = ms_since(t1)
         t1 = time.perf_counter()
         route = None
@@ -483,8 +493,7 @@ class SafePathPlanner:
         t1 = time.perf_counter()
         route = self._simplify(route)
         stages['simplify_ms'] = ms_since(t1)
-        uv = np.array(head + list(route) + tail)
-        return self._result(uv, len(head), len(tail), False, stages, t0)
+        return np.array(head + list(route) + tail), len(head), len(tail), False
 
     def _route(self, rm: Roadmap, s_uv, g_uv):
         """(start -> roadmap -> goal polyline (uv) or None, whether a larger window could
@@ -561,7 +570,7 @@ class SafePathPlanner:
         t = self.analysis.traversable[j0:j1, i0:i1]
         h, w = t.shape
         idx = np.full(t.shape, -1, dtype=np.int64)
-        jj, ii = np.nonzero(t)
+        jj, ii = nonzero2(t)
         idx[jj, ii] = np.arange(jj.size)
         rows, cols, wts = [], [], []
         for dj, di in ((0, 1), (1, 0), (1, 1), (1, -1)):

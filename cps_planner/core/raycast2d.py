@@ -32,16 +32,27 @@ def rays_for_range(max_range_cells: float, spacing_cells: float = 0.7) -> int:
     return int(max(16, np.ceil(TWO_PI * max_range_cells / spacing_cells)))
 
 
-def _runs(m: np.ndarray):
-    """(line, start, end) of the runs of True along the last axis of the 2-D `m` (end
-    exclusive): from the flat indices where a padded row switches on and off."""
-    rows, n = m.shape
-    p = np.zeros((rows, n + 2), dtype=np.int8)
-    p[:, 1:-1] = m
-    d = np.diff(p, axis=1).ravel()           # row r, column c at r * (n + 1) + c
-    st = np.flatnonzero(d == 1)
-    en = np.flatnonzero(d == -1)
-    return st // (n + 1), st % (n + 1), en % (n + 1)
+def _runs(m: np.ndarray, axis: int):
+    """(line, start, end) of the runs of True along `axis` of the 2-D `m` (end exclusive;
+    `line` indexes the other axis), sorted by line then start: each run's first and last
+    cells are the True cells whose predecessor / successor along the axis is False (sparse
+    masks, no transposed copy)."""
+    first = np.empty_like(m)
+    last = np.empty_like(m)
+    if axis == 1:                       # a > b on booleans: a and not b, in one pass
+        first[:, 0], last[:, -1] = m[:, 0], m[:, -1]
+        np.greater(m[:, 1:], m[:, :-1], out=first[:, 1:])
+        np.greater(m[:, :-1], m[:, 1:], out=last[:, :-1])
+    else:
+        first[0], last[-1] = m[0], m[-1]
+        np.greater(m[1:], m[:-1], out=first[1:])
+        np.greater(m[:-1], m[1:], out=last[:-1])
+    fj, fi = np.divmod(np.flatnonzero(first), m.shape[1])
+    lj, li = np.divmod(np.flatnonzero(last), m.shape[1])
+    if axis == 1:           # raster order pairs each row's k-th first cell with its k-th last
+        return fj, fi, li + 1
+    o1, o2 = np.lexsort((fj, fi)), np.lexsort((lj, li))
+    return fi[o1], fj[o1], lj[o2] + 1
 
 
 def wall_segments(blocked: np.ndarray, merge: bool = True) -> np.ndarray:
@@ -52,12 +63,12 @@ def wall_segments(blocked: np.ndarray, merge: bool = True) -> np.ndarray:
     ve = b[1:-1, :-1] != b[1:-1, 1:]     # (h, w+1): edge at u = i, rows v .. v+1
     he = b[:-1, 1:-1] != b[1:, 1:-1]     # (h+1, w): edge at v = j, columns u .. u+1
     if merge:
-        vu, vs, vend = _runs(np.ascontiguousarray(ve.T))    # runs along v on line u
-        hv, hs, hend = _runs(he)                             # runs along u on line v
+        vu, vs, vend = _runs(ve, 0)      # runs along v on line u
+        hv, hs, hend = _runs(he, 1)      # runs along u on line v
     else:
-        vs, vu = np.nonzero(ve)
+        vs, vu = np.divmod(np.flatnonzero(ve), ve.shape[1])
         vend = vs + 1
-        hv, hs = np.nonzero(he)
+        hv, hs = np.divmod(np.flatnonzero(he), he.shape[1])
         hend = hs + 1
     return np.concatenate([np.stack([vu, vs, vu, vend], axis=1),
                            np.stack([hs, hv, hend, hv], axis=1)]).astype(np.float32)

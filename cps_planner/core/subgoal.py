@@ -37,7 +37,7 @@ import time
 import numpy as np
 
 from cps_planner.core.child import ChildParams, ChildPlan, ChildPlanner
-from cps_planner.core.maps import MapAnalysis
+from cps_planner.core.maps import MapAnalysis, nonzero2
 from cps_planner.core.paths import move_caster, path_planner, PathError
 from cps_planner.core.visibility import (
     check_xy, check_xy_array, components, known_window, ms_since, pair_window, PlanningError,
@@ -138,7 +138,7 @@ def corner_vertices(analysis: MapAnalysis, label: int, cluster_cells: float,
     a, b = lab[:-1, :-1], lab[:-1, 1:]        # cells (j, i), (j, i+1) of each 2x2 window
     c, d = lab[1:, :-1], lab[1:, 1:]          # cells (j+1, i), (j+1, i+1)
     cnt = a.astype(np.int8) + b + c + d
-    jj, ii = np.nonzero(cnt == 3)
+    jj, ii = nonzero2(cnt == 3)
     if jj.size == 0:
         return np.zeros((0, 2)), np.zeros((0, 2))
     # blocked quadrant relative to the shared corner at padded (u, v) = (ii, jj)
@@ -185,9 +185,9 @@ def build_visibility_graph(analysis: MapAnalysis, route_uv: np.ndarray, label: i
     import networkx as nx
 
     res = analysis.grid.resolution
-    caster, off, _ = move_caster(analysis)
     corridor = params.corridor_m / res
     win = window_around(route_uv, corridor + 2, known_window(analysis) or (0, 0, 0, 0))
+    caster, off, _ = move_caster(analysis, win)     # every tested segment lies in `win`
     verts, quad = corner_vertices(
         analysis, label, params.cluster_m / res, params.max_vertices, win,
         near=lambda v: _dist_to_polyline(v, route_uv) <= corridor)
@@ -303,6 +303,8 @@ class SubgoalPlanner:
             order = list(ahead[st_v[ahead]]) + list(ahead[~st_v[ahead]])
             found = None
             for k in order:
+                if cur == 0 and k == len(st_xy) - 1:
+                    continue        # P -> T with the children where they are: failed above
                 tries += 1
                 plan = self.child_planner.plan(analysis, st_xy[cur], st_xy[k], cur_kids, sight)
                 if plan.valid:
@@ -337,7 +339,7 @@ class SubgoalPlanner:
 
         res = analysis.grid.resolution
         t1 = time.perf_counter()
-        route = self._taut_roadmap_path(analysis, s_uv, g_uv)
+        route = self._taut_roadmap_path(analysis, s_uv, g_uv, self.params.corridor_m / res)
         stages['vg_route_ms'] = ms_since(t1)
         if route is None:
             return None, None
@@ -371,20 +373,20 @@ class SubgoalPlanner:
         return route, vg
 
     @staticmethod
-    def _taut_roadmap_path(analysis, s_uv, g_uv):
+    def _taut_roadmap_path(analysis, s_uv, g_uv, margin_cells: float = 0.0):
         """The safe roadmap path from s to g (cell coordinates) pulled taut: from each vertex
         jump to the farthest later one in straight traversable line of sight (one batch of
-        rays per vertex kept). None when the roadmap has no route either."""
+        rays per vertex kept). None when the roadmap has no route either. The segment
+        caster covers the path's bounding box grown by `margin_cells` (the visibility
+        graph's corridor reuses it)."""
         g = analysis.grid
         xy = _uv_to_xy(g, np.array([s_uv, g_uv]))
         try:
-            sp = path_planner(analysis)
-            route = sp.plan(xy[0], xy[1]).xy
+            uv = path_planner(analysis).route_uv(xy[0], xy[1])
         except PathError:
             return None
-        u, v = g.world_to_cell_float(route[:, 0], route[:, 1])
-        uv = np.stack([u, v], axis=1)
-        caster, off, _ = move_caster(analysis)
+        need = window_around(uv, margin_cells + 2, known_window(analysis) or (0, 0, 0, 0))
+        caster, off, _ = move_caster(analysis, need)
         out = [uv[0]]
         i, n = 0, uv.shape[0]
         while i < n - 1:

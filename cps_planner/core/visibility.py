@@ -10,11 +10,15 @@ through traversable space.
 Sight is cast on the current map with the shared Open3D grid ray caster
 (`raycast2d.GridRayCaster`): unknown cells block sight by default (an unseen wall may be
 there). All work is cropped to the bounding box of the known area (outside it every cell is
-unknown, hence blocking) and, on maps above WHOLE_BELOW_CELLS, to the window the query needs (both stations'
-discs of radius max_range_m); casters and fans are cached per map analysis and window.
-Cells count as visible when their centre lies within the free range of both fan rays that
-bracket its bearing (conservative next to corners); chosen robot positions are re-checked
-with exact line of sight.
+unknown, hence blocking) and, on maps above WHOLE_BELOW_CELLS, to the window the query
+needs (both stations' discs of radius max_range_m); casters and fans are cached per map
+analysis and window. Cells count as visible when their centre lies within the free range of
+both fan rays that bracket its bearing (conservative next to corners); chosen robot
+positions are re-checked with exact line of sight. The region is built from P's side: P's
+traversable cells in range and P's sight of them are computed once per station and cached
+(a subgoal walk tries many stations T from one P), then cut to T's range and tested
+against T's fan. The child planner searches it on a lattice of every second row and column
+(`_and_region(..., stride)`), a quarter of the cells.
 
 Coordinates: world (x, y) in metres; internally continuous cell coordinates (u, v) =
 (column, row) of the full grid as in `GridMap.world_to_cell_float`. No rclpy.
@@ -30,7 +34,7 @@ import weakref
 import numpy as np
 from scipy import ndimage
 
-from cps_planner.core.maps import MapAnalysis, unique_ints
+from cps_planner.core.maps import MapAnalysis, nonzero2, unique_ints
 # the planning cores share one error type (defined with the parent planner), re-exported here
 from cps_planner.core.parent import PlanningError
 from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, TWO_PI
@@ -100,7 +104,7 @@ class VisibilityParams:
 
 # -- per-analysis caches ---------------------------------------------------------------------
 _CACHE: dict = {}
-_CACHE_MAX = 8
+_CACHE_MAX = 64        # entries of dead analyses are dropped first
 
 
 def cached_for(analysis, key, build):
@@ -242,16 +246,47 @@ def capped_clearance(analysis: MapAnalysis, rows, cols, cap_m: float) -> np.ndar
     obst = analysis.obstacle
     h, w = obst.shape
     r = max(1, int(math.ceil(cap_m / res + 0.5)))
+    out = np.full(rows.size, float(cap_m))
+    # cells whose 3 x 3 blocks of r x r cells hold no obstacle have none within r: cap_m
+    near = _near_obstacle(analysis, r)
+    ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    sel = ~ok
+    sel[ok] = near[rows[ok] // r, cols[ok] // r]
+    sel = np.flatnonzero(sel)
+    if sel.size == 0:
+        return out
     dj, di, d = _disc_offsets(r)
-    jj = rows[:, None] + dj[None, :]
-    ii = cols[:, None] + di[None, :]
+    jj = rows[sel, None] + dj[None, :]
+    ii = cols[sel, None] + di[None, :]
     inside = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
     hit = ~inside
     hit[inside] = obst[jj[inside], ii[inside]]
     first = np.argmax(hit, axis=1)
-    any_hit = hit[np.arange(rows.size), first]
+    any_hit = hit[np.arange(sel.size), first]
     dist = np.where(any_hit, d[first], np.inf) * res - 0.5 * res
-    return np.clip(dist, 0.0, cap_m)
+    out[sel] = np.clip(dist, 0.0, cap_m)
+    return out
+
+
+def _near_obstacle(analysis: MapAnalysis, b: int) -> np.ndarray:
+    """(ceil(h / b), ceil(w / b)) bool: some obstacle cell (or the grid's outside) lies in
+    the 3 x 3 blocks of b x b cells around each block; cached per analysis and b."""
+    def build():
+        obst = analysis.obstacle
+        h, w = obst.shape
+        hb, wb = -(-h // b), -(-w // b)
+        m = obst
+        if (hb * b, wb * b) != (h, w):
+            m = np.ones((hb * b, wb * b), bool)
+            m[:h, :w] = obst
+        blk = m.reshape(hb, b, wb * b).any(axis=1).reshape(hb, wb, b).any(axis=2)
+        p = np.pad(blk, 1, constant_values=True)
+        near = p[1:-1, 1:-1].copy()
+        for dj in (-1, 0, 1):
+            for di in (-1, 0, 1):
+                near |= p[1 + dj:1 + dj + hb, 1 + di:1 + di + wb]
+        return near
+    return cached_for(analysis, ('near_obstacle', int(b)), build)
 
 
 def sight_bound(analysis: MapAnalysis, unknown_blocks_sight: bool = True):
@@ -284,6 +319,7 @@ class SightMap:
         self.offset_uv = np.array([self.window[2], self.window[0]], dtype=float)
         self._caster = None
         self._fans: dict = {}
+        self._discs: dict = {}
         self.build_ms = 0.0
 
     # -- coordinates --------------------------------------------------------------------------
@@ -357,6 +393,46 @@ class SightMap:
         lo = np.floor(ang).astype(np.int64)
         # conservative: within the free range of both rays bracketing the point's bearing
         return (dist_cells <= r[lo % n]) & (dist_cells <= r[(lo + 1) % n])
+
+    def disc_cells(self, comps, xy, max_range_m: float, min_range_m: float, stride: int):
+        """(rows, cols, labels, visible) of the traversable cells (component label > 0 in
+        `comps`) of the lattice of rows and columns that are multiples of `stride` whose
+        centres lie at [min_range_m, max_range_m] from world `xy`, raster order; `visible`:
+        within the free range of both fan rays bracketing each (`visible_points`). Cached
+        per origin (a subgoal walk tries many targets from one station)."""
+        uv = self.xy_to_uv(xy)[0]
+        key = (round(float(uv[0]), 6), round(float(uv[1]), 6), float(max_range_m),
+               float(min_range_m), int(stride), id(comps))
+        hit = self._discs.get(key)
+        if hit is not None:
+            return hit
+        res = self.grid.resolution
+        rc, rmin = max_range_m / res, min_range_m / res
+        cw = comps.window
+        j0, j1, i0, i1 = _disc_window(self.window, uv, rc)
+        j0, j1, i0, i1 = max(j0, cw[0]), min(j1, cw[1]), max(i0, cw[2]), min(i1, cw[3])
+        st = int(stride)
+        lr = np.arange(j0 + (-j0) % st, j1, st)
+        lc = np.arange(i0 + (-i0) % st, i1, st)
+        lab = comps.labels[lr[0] - cw[0]:j1 - cw[0]:st, lc[0] - cw[2]:i1 - cw[2]:st] \
+            if lr.size and lc.size else np.zeros((0, 0), np.int32)
+        # rows within range: column spans from the half-chords (no per-cell distance yet)
+        with np.errstate(invalid='ignore'):
+            half = np.sqrt(rc * rc - (lr + 0.5 - uv[1]) ** 2)
+        ok = lab > 0
+        ok &= (lc[None, :] + 0.5 >= uv[0] - half[:, None]) & \
+            (lc[None, :] + 0.5 <= uv[0] + half[:, None])
+        rr, cc = nonzero2(ok)
+        rows, cols, labels = lr[rr], lc[cc], lab[rr, cc]
+        d = np.hypot(cols + 0.5 - uv[0], rows + 0.5 - uv[1])
+        keep = (d >= rmin) & (d <= rc)
+        rows, cols, labels, d = rows[keep], cols[keep], labels[keep], d[keep]
+        pts = np.stack([cols + 0.5, rows + 0.5], axis=1).astype(np.float32)
+        vis = self.visible_points(xy, max_range_m, pts, d.astype(np.float32))
+        if len(self._discs) > 32:
+            self._discs.clear()
+        self._discs[key] = out = (rows, cols, labels, vis)
+        return out
 
     def visibility_field(self, xy, max_range_m: float, min_range_m: float = 0.0) -> np.ndarray:
         """(h, w) bool mask of the cells whose centres are visible from world `xy` at a
@@ -607,26 +683,20 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
     i0 = max(i0, int(math.floor(np.nanmin(lo))))
     i1 = min(i1, int(math.ceil(np.nanmax(hi))) + 1)
     win = (j0, j1, i0, i1)
-    # the lattice of cells whose row and column are multiples of `stride`
     st = max(1, int(stride))
-    r0, c0 = (-j0) % st, (-i0) % st
-    lab = comps.labels[j0 - cw[0] + r0:j1 - cw[0]:st, i0 - cw[2] + c0:i1 - cw[2]:st]
-    lo, hi = lo[r0::st], hi[r0::st]
-    lr = np.arange(j0 + r0, j1, st)                 # lattice rows and columns (grid indices)
-    lc = np.arange(i0 + c0, i1, st)
-    cand = _label_ok(lab, reach_labels)
-    cand &= (lc[None, :] >= lo[:, None]) & (lc[None, :] <= hi[:, None])
-    # the small discs inside min_range of each station
-    for o in (po, to):
-        a0, a1, b0, b1 = _disc_window(win, o, rmin)
-        ra, rb = np.searchsorted(lr, [a0, a1])
-        ca, cb = np.searchsorted(lc, [b0, b1])
-        if rb > ra and cb > ca:
-            du = lc[ca:cb] + 0.5 - o[0]
-            dv = lr[ra:rb] + 0.5 - o[1]
-            cand[ra:rb, ca:cb] &= ~(dv[:, None] ** 2 + du[None, :] ** 2 < rmin * rmin)
-    rr, cc = np.nonzero(cand)
-    rows, cols, labels = lr[rr], lc[cc], lab[rr, cc]
+    if sight._caster is None:
+        _ = sight.caster
+        stages['sight_caster_ms'] = sight.build_ms
+    # the station P's lattice cells (traversable, within its range, P's sight tested once
+    # per station and cached), cut to T's range and the children's components
+    t1 = time.perf_counter()
+    rows, cols, labels, vis_p = sight.disc_cells(comps, p, params.max_range_m,
+                                                 params.min_range_m, st)
+    stages['fan_parent_ms'] = ms_since(t1)
+    d2 = (cols + 0.5 - to[0]) ** 2 + (rows + 0.5 - to[1]) ** 2
+    ok = (d2 <= rmax * rmax) & (d2 >= rmin * rmin) & _label_ok(labels, reach_labels)
+    ok &= (rows >= j0) & (rows < j1) & (cols >= i0) & (cols < i1)   # float ties at the rim
+    rows, cols, labels, vis_p = rows[ok], cols[ok], labels[ok], vis_p[ok]
     if include_xy is not None and st > 1:
         # cells of these points (robots standing there) tested one by one, off the lattice
         q = sight.xy_to_uv(include_xy)
@@ -641,27 +711,24 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
             (dp2 >= rmin * rmin) & (dt2 >= rmin * rmin)
         if ok.any():
             key = unique_ints(qj[ok] * (i1 + 1) + qi[ok])
-            rows = np.concatenate([rows, key // (i1 + 1)])
-            cols = np.concatenate([cols, key % (i1 + 1)])
-            labels = np.concatenate([labels, comps.labels[rows[-key.size:] - cw[0],
-                                                          cols[-key.size:] - cw[2]]])
+            qr, qc = key // (i1 + 1), key % (i1 + 1)
+            rows = np.concatenate([rows, qr])
+            cols = np.concatenate([cols, qc])
+            labels = np.concatenate([labels, comps.labels[qr - cw[0], qc - cw[2]]])
+            qpts = np.stack([qc + 0.5, qr + 0.5], axis=1).astype(np.float32)
+            vis_p = np.concatenate([vis_p, sight.visible_points(p, params.max_range_m, qpts)])
     stages['and_candidates_ms'] = ms_since(t0)
     if rows.size == 0:
         stages['and_region_ms'] = ms_since(t0)
         return _empty_region(sight, p, t, 'no traversable cell within the working distance '
                              'of both stations', stages)
+    rows, cols, labels = rows[vis_p], cols[vis_p], labels[vis_p]
     pts = np.empty((rows.size, 2), dtype=np.float32)
     pts[:, 0] = cols
     pts[:, 1] = rows
     pts += np.float32(0.5)
-    if sight._caster is None:
-        _ = sight.caster
-        stages['sight_caster_ms'] = sight.build_ms
     t1 = time.perf_counter()
-    ok = sight.visible_points(p, params.max_range_m, pts)
-    stages['fan_parent_ms'] = ms_since(t1)
-    t1 = time.perf_counter()
-    ok[ok] = sight.visible_points(t, params.max_range_m, pts[ok])
+    ok = sight.visible_points(t, params.max_range_m, pts)
     stages['fan_target_ms'] = ms_since(t1)
     rows, cols, labels = rows[ok], cols[ok], labels[ok]
     stages['and_region_ms'] = ms_since(t0)

@@ -1,0 +1,129 @@
+"""Full plan cycles (`CpsPlanner.plan`) on partly revealed real maps, checked against the map
+the planner was given: the target expects new area, every safe path keeps the robot radius
+from every obstacle and unknown cell, and the first step's children see both parent
+stations. Then the parent moves to its target, scans, and the planner plans again."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cps_planner.core.maps import analyze
+from cps_planner.core.planner import candidate_order, CpsPlanner
+from cps_sim.world import load_world, suggest_start, truth_grid
+import planning_maps as pm
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE_M = 0.01          # spacing of the samples along paths and lines of sight
+
+
+def _maps():
+    out = [pytest.param(ROOT / 'worlds' / 'default_campus.yaml', id='default_campus')]
+    out += [pytest.param(p, id=p.stem) for p in pm.shared_map_paths()]
+    return out
+
+
+def _truth(path: Path):
+    """(truth grid, start) of a polygon world or a map_server map (unknown as occupied)."""
+    if path.parent.name == 'worlds':
+        w = load_world(path)
+        return w.grid, w.start_xy
+    truth = truth_grid(pm.load_map(path))
+    return truth, suggest_start(truth)
+
+
+def _samples(a, b):
+    """Points every SAMPLE_M along the segment a -> b, both ends included."""
+    n = max(2, int(np.ceil(np.hypot(*(b - a)) / SAMPLE_M)) + 1)
+    return a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
+
+
+def _cells(grid, pts):
+    i, j = grid.world_to_cell(pts[:, 0], pts[:, 1])
+    return np.asarray(j), np.asarray(i)
+
+
+def _check_cycle(known, parent, kids, plan, planner):
+    """The cycle's invariants on the current map `known` (no truth used)."""
+    assert plan.state == 'planned', plan.reason
+    pp = plan.parent
+    k = candidate_order(pp, planner.params.parent_rule)[plan.target_rank]
+    assert np.allclose(pp.candidates_xy[k], plan.target_xy)
+    assert pp.new_cells[k] > 0 and pp.eligible[k]
+    radius = planner.params.parent.map.robot_radius_m
+    ref = analyze(known, planner.params.parent.map)   # uncropped, exact distance transform
+    clear, trav = ref.clearance_m, ref.traversable
+    first = plan.steps[0]
+    moves = {'parent': (parent, first.parent_xy)}
+    moves.update({f'child{c + 1}': (kids[c], first.children_xy[c]) for c in range(len(kids))})
+    for name, path in plan.paths.items():
+        start, goal = moves[name]
+        xy = path.xy
+        assert np.allclose(xy[0], start) and np.allclose(xy[-1], goal), name
+        segs = list(zip(xy[:-1], xy[1:]))
+        # a robot parked closer than its radius to a wall first escapes to the nearest
+        # traversable cell: that leg (and its mirror at the goal) is not held to the radius
+        if not trav[_cells(known, xy[:1])][0]:
+            segs = segs[1:]
+        if not trav[_cells(known, xy[-1:])][0]:
+            segs = segs[:-1]
+        assert segs, name
+        pts = np.concatenate([_samples(a, b) for a, b in segs])
+        assert clear[_cells(known, pts)].min() >= radius - 1e-9, name
+        assert path.min_clearance_m >= radius - 1e-9
+    # the first step's children see the current and the next parent station (unknown and
+    # occupied cells block sight), within the total station's working distance
+    vis = planner.params.visibility
+    free = (known.data >= 0) & (known.data <= planner.params.parent.map.free_thresh)
+    for c in first.children_xy:
+        for station in (first.from_xy, first.parent_xy):
+            assert free[_cells(known, _samples(c, station))].all()
+            d = np.hypot(*(c - station))            # float ties at the ends only
+            assert vis.min_range_m - 1e-6 <= d <= vis.max_range_m + 1e-6
+
+
+def _campaign(path, cycles, until_done=False):
+    truth, start = _truth(path)
+    known = pm.reveal(truth, start)
+    parent, kids = np.asarray(start, float), pm.place_children(known, start)
+    planner = CpsPlanner(seed=1)
+    for it in range(cycles):
+        plan = planner.plan(known, parent, kids)
+        if until_done and plan.state == 'done':
+            return it
+        _check_cycle(known, parent, kids, plan, planner)
+        parent = np.asarray(plan.target_xy, float)
+        kids = np.asarray(plan.steps[-1].children_xy, float)
+        before = int((known.data >= 0).sum())
+        known = pm.reveal(truth, parent, known=known)
+        assert int((known.data >= 0).sum()) > before
+    return cycles
+
+
+@pytest.mark.parametrize('path', _maps())
+def test_plan_cycles_on_real_maps(path):
+    assert _campaign(path, cycles=5) == 5
+
+
+def test_small_map_until_done():
+    paths = [p for p in pm.shared_map_paths() if p.stem == 'small_house']
+    if not paths:
+        pytest.skip('../shared/maps is absent')
+    n = _campaign(paths[0], cycles=30, until_done=True)
+    assert 1 <= n < 30, 'not done after 30 cycles'
+
+
+def test_deterministic_given_a_seed():
+    truth, start = _truth(ROOT / 'worlds' / 'default_campus.yaml')
+    known = pm.reveal(truth, start)
+    kids = pm.place_children(known, start)
+    a = CpsPlanner(seed=3).plan(known, start, kids)
+    b = CpsPlanner(seed=3).plan(known, start, kids)
+    assert a.state == b.state == 'planned'
+    assert a.target_xy == b.target_xy and a.target_rank == b.target_rank
+    assert len(a.steps) == len(b.steps)
+    for sa, sb in zip(a.steps, b.steps):
+        assert np.array_equal(sa.parent_xy, sb.parent_xy)
+        assert np.array_equal(sa.children_xy, sb.children_xy)
+    assert sorted(a.paths) == sorted(b.paths)
+    for name in a.paths:
+        assert np.array_equal(a.paths[name].xy, b.paths[name].xy)
