@@ -155,6 +155,8 @@ class GridMap:
 
 
 def _first_out_of_range(data: np.ndarray):
+    if data.size == 0 or (data.min() >= -1 and data.max() <= 100):
+        return None           # the common case: two reductions, no boolean image
     bad = (data < -1) | (data > 100)
     if bad.any():
         return int(data[bad].flat[0])
