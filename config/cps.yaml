@@ -81,7 +81,7 @@ mapper_node:
     z_min_m: 0.15  # obstacle band bottom above the ground, m [-10.0, 100.0]
     z_max_m: 2.5  # obstacle band top above the ground, m [-10.0, 100.0]
     min_hits: 2  # in-band points a cell needs to be occupied [1, 10000]
-    clear_occupied: true  # later scans may free occupied cells (majority vote)
+    clear_occupied: false  # later scans may free occupied cells (majority vote; off: a static world, and grazing rays would free true wall cells)
     n_azimuth_bins: 1800  # free-range profile bins per scan [8, 100000]
     free_max_range_m: 30.0  # cells farther from the scanner are not freed, m [0.1, 1000.0]
     out_dir: ''  # folder for scans/, model.ply and map.yaml (empty: memory only)

@@ -35,10 +35,17 @@ NODES = [   # (process name, module)
     ('planner_node', 'cps_planner.nodes.planner_node'),
     ('coordinator_node', 'cps_planner.nodes.coordinator_node'),
 ]
-PARENT_STRATEGIES = {           # Eq. 1 weights (alpha, beta) or a rule
+# Eq. 1, G = clearance [m] + alpha / L [L in m] + beta * S [S in 0.1 m cells], weights or a
+# rule. `paper` keeps the paper's numbers (there beta * S, thousands of cells, dominates and
+# alpha / L is negligible). The variants are weighted so that each means what its name says:
+# max_gain (paper's alpha = 0): beta = 0.01 so that S outweighs the clearance (1000 cells ->
+# 10 against a clearance of 0.3-3 m); min_travel (paper's beta = 0): alpha = 100 m so that
+# 1/L outweighs the clearance (L = 10 m -> 10); nearest_frontier: explore_lite's rule, the
+# eligible candidate with the shortest geodesic travel, the same CPS constraints.
+PARENT_STRATEGIES = {
     'paper': {'alpha': 0.01, 'beta': 0.001, 'rule': 'eq1'},
-    'max_gain': {'alpha': 0.0, 'beta': 0.001, 'rule': 'eq1'},
-    'min_travel': {'alpha': 0.01, 'beta': 0.0, 'rule': 'eq1'},
+    'max_gain': {'alpha': 0.0, 'beta': 0.01, 'rule': 'eq1'},
+    'min_travel': {'alpha': 100.0, 'beta': 0.0, 'rule': 'eq1'},
     'nearest_frontier': {'alpha': 0.01, 'beta': 0.0, 'rule': 'nearest_frontier'},
 }
 

@@ -118,6 +118,15 @@ class CampaignResult:
     time_s: dict
     tracks: dict = field(repr=False)
     grid: object = field(repr=False, compare=False)
+    resection_angles_deg: tuple = field(default=(), repr=False)
+
+    @property
+    def scans_to_coverage(self) -> dict:
+        """Coverage level -> the first scan whose map reached it (None if never)."""
+        out = {}
+        for level in (0.9, 0.95, 0.99):
+            out[level] = next((h.scan for h in self.history if h.coverage >= level), None)
+        return out
 
     @property
     def error_pct_of_travel(self) -> float:
@@ -146,6 +155,7 @@ class CampaignResult:
             'children': self.children, 'stations': [list(s) for s in self.stations],
             'failures': list(self.failures), 'sim_time_s': self.sim_time_s,
             'time_s': dict(self.time_s), 'engine': 'fast_campaign',
+            'resection_angles_deg': [list(a) for a in self.resection_angles_deg],
         }
         if history:
             m['history'] = [h.as_dict() for h in self.history]
@@ -394,6 +404,7 @@ class _Engine:
         self.history: list = []
         self.failures: list = []
         self.plan_ms: list = []
+        self.resection_angles: list = []   # per accepted resection: pairwise angles, deg
         self.sim_s = 0.0
         self.stamp_ns = 0
         self.map_version = 0
@@ -509,7 +520,8 @@ class _Engine:
             t0 = time.perf_counter()
             grid = self.plan_grid()
             try:
-                cp = self.planner.plan(grid, (px, py), kxy, self.children)
+                cp = self.planner.plan(grid, (px, py), kxy, self.children,
+                                       parent_cov=self.loc.parent_pose().cov)
             except PlanningError as e:
                 self.time_s['plan'] += time.perf_counter() - t0
                 try:
@@ -642,6 +654,22 @@ class _Engine:
         for r in who:
             self.last_fix[r] = self.est(r)
             self.stale.discard(r)
+        if a.program == 'resection':
+            self.resection_angles.append(self._angles_deg(team, epoch.targets))
+
+    @staticmethod
+    def _angles_deg(team, targets) -> tuple:
+        """Angles (deg, [0, 180]) between every pair of measured children seen from the
+        parent's true position."""
+        px, py, _ = team.parent.pose
+        b = [math.atan2(team.children[t].pose[1] - py, team.children[t].pose[0] - px)
+             for t in targets]
+        out = []
+        for i in range(len(b)):
+            for j in range(i + 1, len(b)):
+                d = abs(b[i] - b[j]) % (2 * math.pi)
+                out.append(round(math.degrees(min(d, 2 * math.pi - d)), 2))
+        return tuple(out)
 
     def scan(self):
         from cps_planner.core.mapper import MapperError
@@ -700,7 +728,8 @@ class _Engine:
             child_strategy=self.ns['child_planner_node'].child_strategy,
             children=len(self.children), stations=tuple(self.stations),
             history=tuple(self.history), failures=tuple(self.failures),
-            sim_time_s=self.sim_s, time_s=ts, tracks=self.tracks, grid=self.grid)
+            sim_time_s=self.sim_s, time_s=ts, tracks=self.tracks, grid=self.grid,
+            resection_angles_deg=tuple(self.resection_angles))
 
 
 def run_campaign(world_path_or_world, seed: int = 1, children: int = 2, max_scans: int = 0,

@@ -133,7 +133,7 @@ def test_refused_measurements_fail_after_max_retries(world):
 
 @pytest.mark.parametrize('kw, field', [
     (dict(parent_strategy='greedy'), 'parent_strategy'),
-    (dict(child_strategy='error_aware'), 'child_strategy'),
+    (dict(child_strategy='greedy'), 'child_strategy'),
     (dict(children=1), 'children'),
     (dict(params={'no_such_param': 1}), 'no_such_param'),
     (dict(params={'mapper_node': {'resolution': 'fine'}}), 'mapper_node.resolution'),

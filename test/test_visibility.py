@@ -234,7 +234,10 @@ def test_strided_region_is_the_full_region_on_the_lattice_plus_included_cells():
     vis = VisibilityParams(max_range_m=12.0)
     p, t = np.array([7.0, 10.0]), np.array([16.0, 10.0])
     full = and_region(a, p, t, vis)
-    kids = np.array([[8.15, 11.05], [20.0, 4.0]])       # one in the region, off the lattice
+    jj, ii = np.nonzero(full.mask & ((np.arange(a.grid.height)[:, None] % 2 == 1) |
+                                     (np.arange(a.grid.width)[None, :] % 2 == 1)))
+    x0, y0 = a.grid.cell_to_world(ii[len(ii) // 2], jj[len(jj) // 2])
+    kids = np.array([[x0, y0], [20.0, 4.0]])           # one in the region, off the lattice
     sight = sight_map(a, vis)
     comps = components(a)
     reg = visibility._and_region(sight, comps, p, t, vis, None, 2, kids)

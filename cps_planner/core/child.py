@@ -29,8 +29,11 @@ taken modulo 180 deg (a child opposite another adds no new direction for the tot
 station's fix). For four children this gives lines of sight 45 deg apart (modulo 180 deg),
 the evenly spread set; `ChildPlan.score` stays the mean of Eq. (2) over all pairs.
 
-Strategies: 'score' (the above) and 'random' (uniformly random valid cells, seeded: condition
-(a) of the paper's simulations); conditions (b)-(d) are weight settings of alpha_c/beta_c.
+Strategies: 'score' (the above), 'random' (uniformly random valid cells, seeded: condition
+(a) of the paper's simulations) and 'error_aware' (the placement with the lowest predicted
+parent error after the step, `cps_planner.core.error_aware`; it needs the parent's
+covariance: `ChildPlanner.set_prior`); conditions (b)-(d) are weight settings of
+alpha_c/beta_c.
 """
 from __future__ import annotations
 
@@ -45,7 +48,7 @@ from cps_planner.core.visibility import (
     _and_region, AndRegion, capped_clearance, check_xy, check_xy_array, components, ms_since,
     pair_window, PlanningError, sight_map, SightMap, VisibilityParams, window_contains)
 
-STRATEGIES = ('score', 'random')
+STRATEGIES = ('score', 'random', 'error_aware')
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,9 @@ class ChildParams:
     keep_inside: bool = True
     region_stride: int = 2
     min_line_angle_rad: float = math.radians(20.0)   # hard: lines of sight from T apart
+    error_lookahead_m: float = 10.0   # error_aware: heading error weighed at this distance
+    error_samples: int = 60           # error_aware: AND cells scored as pairs
+    stay_tolerance: float = 0.1       # error_aware: children stay unless moving gains more
 
     def __post_init__(self):
         for name in ('alpha_c', 'beta_c', 'd_target_m', 'clearance_cap_m',
@@ -100,6 +106,12 @@ class ChildParams:
             raise PlanningError('region_stride', self.region_stride, 'must be an int >= 1')
         if not isinstance(self.refine_rounds, int) or self.refine_rounds < 0:
             raise PlanningError('refine_rounds', self.refine_rounds, 'must be an int >= 0')
+        for name in ('error_lookahead_m', 'stay_tolerance'):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise PlanningError(name, v, 'must be a finite number >= 0')
+        if not isinstance(self.error_samples, int) or self.error_samples < 2:
+            raise PlanningError('error_samples', self.error_samples, 'must be an int >= 2')
         if self.strategy not in STRATEGIES:
             raise PlanningError('strategy', self.strategy, f'must be one of {STRATEGIES}')
 
@@ -212,6 +224,16 @@ class ChildPlanner:
         self.params = params or ChildParams()
         self.visibility = visibility or VisibilityParams()
         self.seed = seed
+        self.prior = None          # error_aware: (pose4, cov4) of the parent before a step
+        self.error_model = None
+
+    def set_prior(self, parent_xy=None, parent_cov=None):
+        """The parent's estimate before the next step, for 'error_aware': `parent_cov`
+        (4, 4) over (x, y, z, yaw) or ROS (6, 6) [m², rad²]; None resets (each step is then
+        scored from an exact pose at its own station)."""
+        from cps_planner.core.error_aware import prior_from
+
+        self.prior = None if parent_xy is None else prior_from(parent_xy, parent_cov)
 
     def plan(self, analysis: MapAnalysis, parent_xy, target_xy, children_xy,
              sight: SightMap | None = None) -> ChildPlan:
@@ -242,8 +264,18 @@ class ChildPlanner:
                              sorted(set(kid_labels.tolist()) - {0}), self.params.region_stride,
                              kids if self.params.keep_inside else None)
         stages.update(region.stages_ms)
-        out = _Search(analysis, sight, region, p, t, kids, kid_labels, self.params,
-                      self.visibility, np.random.default_rng(self.seed), stages).run()
+        search = _Search(analysis, sight, region, p, t, kids, kid_labels, self.params,
+                         self.visibility, np.random.default_rng(self.seed), stages)
+        if self.params.strategy == 'error_aware':
+            from cps_planner.core.error_aware import default_model, prior_from
+
+            if self.error_model is None:
+                self.error_model = default_model()
+            prior = self.prior
+            if prior is not None:      # the covariance is the parent's, at this station
+                prior = prior_from(p, prior[1])
+            search.error_model, search.prior = self.error_model, prior
+        out = search.run()
         stages['child_total_ms'] = ms_since(t0)
         return out
 
@@ -379,7 +411,7 @@ class _Search:
         targets = np.full((self.n, 2), np.nan)
         targets[fixed] = self.kids[fixed]
         free = [int(k) for k in np.flatnonzero(~fixed)]
-        if not free:
+        if not free and self.params.strategy != 'error_aware':   # error_aware may move them
             return self._finish(targets, fixed, np.zeros((0, 2)))
         for k in free:
             if self.kid_labels[k] == 0:
@@ -393,6 +425,12 @@ class _Search:
             out = self._random(targets, fixed, free)
             st['random_ms'] = ms_since(t0)
             return out
+        if self.params.strategy == 'error_aware':
+            from cps_planner.core.error_aware import place_children
+
+            return place_children(self, targets, fixed, free,
+                                  getattr(self, 'error_model', None),
+                                  getattr(self, 'prior', None))
         idx = block_samples(reg, self.rng.random(reg.count), self.params.max_samples)
         sxy = reg.xy_of(idx)
         ok = self._sees_both(sxy)

@@ -9,7 +9,8 @@ with the same CPS constraints).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+import math
 import time
 
 import numpy as np
@@ -93,6 +94,20 @@ class CpsPlanner:
         self.parent_planner = ParentPlanner(self.params.parent)
         self.subgoal_planner = SubgoalPlanner(self.params.subgoal, self.params.child,
                                               self.params.visibility, self.seed)
+        self._relaxed: dict = {}
+
+    def _subgoal_planners(self):
+        """The subgoal planner, then ones whose children may be less spread in angle."""
+        yield self.subgoal_planner
+        base = self.params.child.min_line_angle_rad
+        for deg in (10.0, 5.0):
+            if math.radians(deg) < base - 1e-9:
+                key = ('relaxed', deg)
+                if key not in self._relaxed:
+                    child = replace(self.params.child, min_line_angle_rad=math.radians(deg))
+                    self._relaxed[key] = SubgoalPlanner(self.params.subgoal, child,
+                                                        self.params.visibility, self.seed)
+                yield self._relaxed[key]
 
     def plan_parent(self, grid: GridMap, parent_xy) -> tuple[ParentPlan, np.ndarray]:
         """The parent half: Eq. (1) over the candidates, and the eligible candidates' (K, 2)
@@ -108,9 +123,12 @@ class CpsPlanner:
 
         return analyze(grid, self.params.parent.map, crop=True)
 
-    def plan_team(self, analysis, parent_xy, children_xy, ranked_xy, child_names=None):
+    def plan_team(self, analysis, parent_xy, children_xy, ranked_xy, child_names=None,
+                  parent_cov=None):
         """The child half: the first ranked target reachable with the CPS constraints, its
         subgoal steps (each with Eq. (2) child positions) and the first step's safe paths.
+        parent_cov: the parent's pose covariance now ((4, 4) x, y, z, yaw or ROS (6, 6);
+        m², rad²), used by the 'error_aware' child strategy (None: an exact pose).
         Returns (state, reason, subgoal plan, target_xy, rank, steps, paths, stages_ms)."""
         t0 = time.perf_counter()
         p = self.params
@@ -120,15 +138,22 @@ class CpsPlanner:
         px = np.asarray(parent_xy, dtype=float)
         stages: dict[str, float] = {}
         reasons, sub, chosen = [], None, None
-        for rank, target in enumerate(np.asarray(ranked_xy)[:p.max_target_tries]):
-            sub = self.subgoal_planner.plan(analysis, px, target, kids)
-            for name, v in sub.stages_ms.items():
-                stages[f'sub_{name}'] = stages.get(f'sub_{name}', 0.0) + v
-            if sub.reachable and sub.steps:
-                chosen = (rank, target)
+        # the children's angular spread is relaxed step by step (never below 5 deg; the
+        # localizer refuses 1 deg) when no candidate is reachable with the configured one
+        for planner in self._subgoal_planners():
+            planner.child_planner.set_prior(px, parent_cov)
+            for rank, target in enumerate(np.asarray(ranked_xy)[:p.max_target_tries]):
+                sub = planner.plan(analysis, px, target, kids)
+                for name, v in sub.stages_ms.items():
+                    stages[f'sub_{name}'] = stages.get(f'sub_{name}', 0.0) + v
+                if sub.reachable and sub.steps:
+                    chosen = (rank, target)
+                    break
+                ang = math.degrees(planner.child_planner.params.min_line_angle_rad)
+                reasons.append(f'candidate {rank} at ({target[0]:.2f}, {target[1]:.2f}) '
+                               f'(children >= {ang:.0f} deg apart): {sub.reason}')
+            if chosen is not None:
                 break
-            reasons.append(f'candidate {rank} at ({target[0]:.2f}, {target[1]:.2f}): '
-                           f'{sub.reason}')
         stages['subgoal_ms'] = (time.perf_counter() - t0) * 1e3
         if chosen is None:
             stages['team_ms'] = stages['subgoal_ms']
@@ -155,8 +180,10 @@ class CpsPlanner:
         return 'planned', '', sub, (float(target[0]), float(target[1])), int(rank), \
             sub.steps, paths, stages
 
-    def plan(self, grid: GridMap, parent_xy, children_xy, child_names=None) -> CyclePlan:
-        """Both halves in one call (what planner_node composes from its two nodes)."""
+    def plan(self, grid: GridMap, parent_xy, children_xy, child_names=None,
+             parent_cov=None) -> CyclePlan:
+        """Both halves in one call (what planner_node composes from its two nodes);
+        parent_cov as for `plan_team`."""
         t0 = time.perf_counter()
         pp, ranked = self.plan_parent(grid, parent_xy)
         stages = {f'parent_{k}': v for k, v in pp.stages_ms.items()}
@@ -164,7 +191,7 @@ class CpsPlanner:
             stages['total_ms'] = (time.perf_counter() - t0) * 1e3
             return CyclePlan('done', pp.reason, pp, None, None, None, (), {}, stages)
         state, reason, sub, target, rank, steps, paths, st = self.plan_team(
-            pp.analysis, pp.parent_xy, children_xy, ranked, child_names)
+            pp.analysis, pp.parent_xy, children_xy, ranked, child_names, parent_cov)
         stages.update(st)
         stages['total_ms'] = (time.perf_counter() - t0) * 1e3
         return CyclePlan(state, reason, pp, sub, target, rank, steps, paths, stages)

@@ -80,13 +80,17 @@ class VisibilityParams:
     min_range_m / max_range_m: working distance of the total station (m); a child must be
     within it of both parent stations. unknown_blocks_sight: unknown cells stop sight (the
     safe default) - when False only occupied cells do. ray_spacing_cells: widest gap between
-    neighbouring rays of a visibility fan at full range (cells).
+    neighbouring rays of a visibility fan at full range (cells). sight_margin_cells: blocking
+    cells are grown by this many cells for robot-to-robot sight, so that a line the grid
+    lets pass a wall corner by less than a cell (where the true wall may stand) is not
+    planned on; robots stand >= robot radius from obstacles, outside the margin.
     """
 
     min_range_m: float = 1.3
     max_range_m: float = 30.0
     unknown_blocks_sight: bool = True
     ray_spacing_cells: float = 0.7
+    sight_margin_cells: int = 1
 
     def __post_init__(self):
         for name in ('min_range_m', 'max_range_m', 'ray_spacing_cells'):
@@ -304,7 +308,7 @@ class SightMap:
     fans per origin. Queries must stay inside the window."""
 
     def __init__(self, analysis: MapAnalysis, unknown_blocks_sight: bool = True,
-                 ray_spacing_cells: float = 0.7, window=None):
+                 ray_spacing_cells: float = 0.7, window=None, margin_cells: int = 0):
         self.analysis = analysis
         self.grid = analysis.grid
         self.unknown_blocks_sight = bool(unknown_blocks_sight)
@@ -316,6 +320,10 @@ class SightMap:
             self.blocked = ~analysis.free[j0:j1, i0:i1]   # unknown and uncertain cells block
         else:
             self.blocked = analysis.occupied[j0:j1, i0:i1]
+        if margin_cells > 0:
+            from scipy import ndimage
+            self.blocked = ndimage.binary_dilation(
+                self.blocked, structure=np.ones((3, 3), bool), iterations=int(margin_cells))
         self.offset_uv = np.array([self.window[2], self.window[0]], dtype=float)
         self._caster = None
         self._fans: dict = {}
@@ -468,9 +476,11 @@ def sight_map(analysis: MapAnalysis, params: VisibilityParams | None = None,
     params = params or VisibilityParams()
     bound = sight_bound(analysis, params.unknown_blocks_sight)
     need = bound if need is None else need
-    kind = ('sight', params.unknown_blocks_sight, params.ray_spacing_cells)
+    kind = ('sight', params.unknown_blocks_sight, params.ray_spacing_cells,
+            params.sight_margin_cells)
     return windowed(analysis, kind, need, bound, lambda win: SightMap(
-        analysis, params.unknown_blocks_sight, params.ray_spacing_cells, win))
+        analysis, params.unknown_blocks_sight, params.ray_spacing_cells, win,
+        params.sight_margin_cells))
 
 
 def pair_window(analysis: MapAnalysis, xy, params: VisibilityParams):

@@ -44,7 +44,8 @@ PARAMS = [
     Param('z_min_m', 0.15, 'obstacle band bottom above the ground, m', (-10.0, 100.0)),
     Param('z_max_m', 2.5, 'obstacle band top above the ground, m', (-10.0, 100.0)),
     Param('min_hits', 2, 'in-band points a cell needs to be occupied', (1, 10000)),
-    Param('clear_occupied', True, 'later scans may free occupied cells (majority vote)'),
+    Param('clear_occupied', False, 'later scans may free occupied cells (majority vote; off: '
+          'a static world, and grazing rays would free true wall cells)'),
     Param('n_azimuth_bins', 1800, 'free-range profile bins per scan', (8, 100000)),
     Param('free_max_range_m', 30.0, 'cells farther from the scanner are not freed, m',
           (0.1, 1000.0)),

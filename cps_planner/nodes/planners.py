@@ -44,6 +44,7 @@ CHILD_STRATEGIES = {   # the paper's conditions of Section V-A-2, plus ours (Eq.
     'random': dict(strategy='random'),                                 # (a)
     'angle_only': dict(alpha_c=1.0, beta_c=0.01, strategy='score'),    # (c) alpha_c >> beta_c
     'distance_only': dict(alpha_c=0.01, beta_c=1.0, strategy='score'),  # (d) alpha_c << beta_c
+    'error_aware': dict(strategy='error_aware'),   # least predicted parent error (ours)
 }
 PARENT_RULE = {'paper': 'eq1', 'max_gain': 'eq1', 'min_travel': 'eq1',
                'nearest_frontier': 'nearest_frontier'}
@@ -152,6 +153,7 @@ class _MapInput:
         self.grid = None
         self.map_stamp_ns = None
         self.poses: dict[str, tuple] = {}
+        self.covs: dict[str, np.ndarray] = {}     # robot -> ROS (6, 6) pose covariance
         self.create_subscription(OccupancyGrid, '/map', self._on_map, qos.MAP)
         for r in robots:
             self.create_subscription(PoseWithCovarianceStamped,
@@ -179,6 +181,7 @@ class _MapInput:
             self.get_logger().error(f'pose of {robot} rejected: {err}')
             return
         self.poses[robot] = (e.x_m, e.y_m, e.yaw_rad)
+        self.covs[robot] = np.asarray(e.cov, dtype=float)
         self.on_inputs('pose')
 
 
@@ -345,7 +348,8 @@ class ChildPlannerNode(_MapInput, Node):
         kids = np.array([self.poses[c][:2] for c in self.children])
         try:
             state, reason, sub, target, rank, steps, paths, stages = self.core.plan_team(
-                self.analysis, (px, py), kids, ranked, self.children)
+                self.analysis, (px, py), kids, ranked, self.children,
+                parent_cov=self.covs.get(self.p.parent_name))
         except PlanningError as e:
             self.get_logger().error(f'child planning failed: {e}')
             self.publish_status('error', str(e), plan_ns, map_ns)
