@@ -366,7 +366,13 @@ class CoordinatorNode(Node):
         if not fut.done():
             return False
         if not fut.result().success:
-            self.failure(f'scan refused: {fut.result().message}')
+            # the scanner may still be connecting to its inputs: ask again every 0.5 s until
+            # the deadline, then count a failure
+            if self.expired():
+                self.failure(f'scan refused: {fut.result().message}')
+            elif self.now_wall() >= self.pending.setdefault('retry_at', self.now_wall() + 0.5):
+                self.pending['fut'] = self.cli['scan'].call_async(Trigger.Request())
+                self.pending.pop('retry_at')
             return False
         scans = int((self.mapper_status or {}).get('scans', 0))
         if scans > self.pending['before']:
@@ -452,6 +458,7 @@ class CoordinatorNode(Node):
         self.retries += 1
         self.reason = reason
         self.log(f'{reason}; retry {self.retries}/{self.p.max_retries}', warn=True)
+        failed = self.action
         self.action, self.wait, self.pending, self.deadline = None, None, {}, None
         if self.retries > self.p.max_retries:
             self.phase = 'failed'
@@ -471,6 +478,10 @@ class CoordinatorNode(Node):
         if self.queue:
             self.phase = 'running'
             self.log('returning ' + ', '.join(back) + ' to their last known positions')
+        elif isinstance(failed, Scan):
+            # nobody moved: the parent stands at the target, take the scan again
+            self.queue = [Scan(failed.step)]
+            self.phase = 'running'
         else:
             self.start_planning()
         self.publish_state()

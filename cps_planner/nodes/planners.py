@@ -196,6 +196,8 @@ class ParentPlannerNode(_MapInput, Node):
         self.cand_pub = self.create_publisher(MarkerArray, '/planner/candidates', qos.MARKERS)
         self.timing_pub = self.create_publisher(DiagnosticArray, '/planner/timings', qos.STATUS)
         self.create_service(Trigger, SERVICES['/planner/replan'].name, self.on_replan)
+        # the parent planner reports its own errors (the child planner reports the rest)
+        self.status_pub = self.create_publisher(DiagnosticStatus, '/planner/status', qos.STATUS)
         self.planned_map = None
         self.last_plan_ns = 0
         self.get_logger().info(f'parent planner ready: strategy {p.parent_strategy}, alpha '
@@ -225,8 +227,13 @@ class ParentPlannerNode(_MapInput, Node):
             pp, ranked = self.core.plan_parent(self.grid, (x, y))
         except PlanningError as e:
             self.get_logger().error(f'parent planning failed: {e}')
-            path = path_to_msg(np.zeros((0, 3)), self.p.map_frame, stamp)
-            self.ranked_pub.publish(path)
+            msg = DiagnosticStatus(name='planner', hardware_id=self.get_name(), message='error')
+            msg.level = DiagnosticStatus.WARN
+            vals = {'state': 'error', 'reason': f'parent planner: {e}', 'plan_stamp_ns': stamp,
+                    'map_stamp_ns': self.map_stamp_ns if self.map_stamp_ns is not None else -1,
+                    'steps': 0, 'subgoal_retrieval': False, 'target': '', 'rank': ''}
+            msg.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
+            self.status_pub.publish(msg)
             return False, str(e)
         ms = (time.perf_counter() - t0) * 1e3
         path = path_to_msg(np.c_[ranked, np.zeros(len(ranked))] if len(ranked) else
