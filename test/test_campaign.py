@@ -13,21 +13,7 @@ import pytest
 
 from ros_util import ROOT
 
-SMALL_WORLD = """\
-name: test_yard
-resolution: 0.1
-bounds: [0.0, 0.0, 36.0, 24.0]
-default_height_m: 4.0
-fence: true
-start: [6.0, 12.0]
-obstacles:
-  - polygon: [[12, 4], [20, 4], [20, 10], [12, 10]]
-    height_m: 6.0
-  - polygon: [[14, 15], [24, 15], [24, 20], [14, 20]]
-    height_m: 5.0
-  - circle: [29.0, 9.0, 1.5]
-    height_m: 8.0
-"""
+from planning_maps import SMALL_WORLD  # noqa: E402  (the test yard, shared)
 
 
 def _campaign(tmp_path, *extra, timeout=400):
