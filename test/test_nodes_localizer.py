@@ -48,7 +48,7 @@ def _nees_xy(est, truth):
 
 
 def _latest(c, topic):
-    return pose_from_msg(c.messages(topic)[-1])
+    return pose_from_msg(c.wait_message(topic, 20))   # waits for the first one if need be
 
 
 def test_cps_cycle_estimates_within_covariance(team):
