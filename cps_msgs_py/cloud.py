@@ -24,6 +24,7 @@ import sys
 
 import numpy as np
 
+from cps_msgs_py.errors import FieldError
 from cps_msgs_py.pose import to_stamp
 
 # sensor_msgs/PointField datatype constants
@@ -41,13 +42,10 @@ NATIVE_BIGENDIAN = sys.byteorder == 'big'
 XYZ = ('x', 'y', 'z')
 
 
-class CloudError(ValueError):
+class CloudError(FieldError):
     """A cloud or cloud message is malformed; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid cloud field {field_name!r} = {value!r}: {reason}')
+    template = 'invalid cloud field {field!r} = {value!r}: {reason}'
 
 
 # -- dtype <-> PointField ---------------------------------------------------------------------

@@ -17,18 +17,17 @@ import math
 
 import numpy as np
 
+from cps_msgs_py.errors import FieldError
+
 UNKNOWN = -1
 FREE = 0
 OCCUPIED = 100
 
 
-class GridError(ValueError):
+class GridError(FieldError):
     """A grid or grid message is malformed; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid grid field {field_name!r} = {value!r}: {reason}')
+    template = 'invalid grid field {field!r} = {value!r}: {reason}'
 
 
 @dataclass

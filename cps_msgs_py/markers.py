@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from cps_msgs_py.errors import FieldError
 from cps_msgs_py.pose import to_stamp
 from cps_msgs_py.topics import MAP_FRAME
 
@@ -22,13 +23,10 @@ DEFAULT_MAX_POINTS = 20_000
 WHITE = (1.0, 1.0, 1.0, 1.0)
 
 
-class MarkerError(ValueError):
+class MarkerError(FieldError):
     """Marker input is malformed; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid marker field {field_name!r} = {value!r}: {reason}')
+    template = 'invalid marker field {field!r} = {value!r}: {reason}'
 
 
 # -- helpers --------------------------------------------------------------------------------

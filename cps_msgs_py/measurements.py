@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from cps_msgs_py import cloud
+from cps_msgs_py.errors import FieldError
 from cps_msgs_py.topics import MEASUREMENT_FIELDS
 
 # packed (point_step 52), the same dtype as cps_planner.core.measurement.measurement_dtype()
@@ -25,13 +26,10 @@ _ANGLES = ('azimuth', 'elevation')
 _VARIANCES = ('var_range', 'var_azimuth', 'var_elevation')
 
 
-class MeasurementError(ValueError):
+class MeasurementError(FieldError):
     """A measurement epoch is malformed; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid measurement field {field_name!r} = {value!r}: {reason}')
+    template = 'invalid measurement field {field!r} = {value!r}: {reason}'
 
 
 def _first_bad(values: np.ndarray, bad: np.ndarray):

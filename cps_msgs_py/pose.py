@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from cps_msgs_py.errors import FieldError
 from cps_msgs_py.topics import MAP_FRAME
 
 NS_PER_S = 1_000_000_000
@@ -27,13 +28,10 @@ COVARIANCE_SYMMETRY_TOL = 1e-9   # relative to the largest |entry|
 _INT32_MIN, _INT32_MAX = -2 ** 31, 2 ** 31 - 1
 
 
-class PoseError(ValueError):
+class PoseError(FieldError):
     """A pose, path or stamp is malformed; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid pose field {field_name!r} = {value!r}: {reason}')
+    template = 'invalid pose field {field!r} = {value!r}: {reason}'
 
 
 class PoseXYZYaw(NamedTuple):

@@ -36,6 +36,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from cps_msgs_py.errors import FieldError
 from cps_planner.campaign import PARENT_STRATEGIES
 from cps_planner.core.cps_cycle import cycle_actions, Drive, Measure, PlanStep, Scan
 
@@ -48,13 +49,10 @@ COVERAGE_RADIUS_M = 0.3       # cps-campaign's robot radius for coverage unless 
 TRACK_STEP_M = 0.05            # tracks keep a point when the robot moved more than this
 
 
-class FastCampaignError(ValueError):
+class FastCampaignError(FieldError):
     """Bad engine input; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid {field_name} = {value!r}: {reason}')
+    template = 'invalid {field} = {value!r}: {reason}'
 
 
 # -- results --------------------------------------------------------------------------------

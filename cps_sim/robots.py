@@ -22,6 +22,7 @@ import time
 import numpy as np
 from scipy import ndimage
 
+from cps_msgs_py.errors import FieldError
 from cps_msgs_py.grid import GridMap
 from cps_planner.core.maps import analyze, MapParams
 
@@ -30,13 +31,10 @@ _EPS_M = 1e-9
 _EPS_RAD = 1e-9
 
 
-class SimParamError(ValueError):
+class SimParamError(FieldError):
     """A simulator parameter or input is invalid; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid {field_name} = {value!r}: {reason}')
+    template = 'invalid {field} = {value!r}: {reason}'
 
 
 def check_positive(name: str, value, allow_inf: bool = False) -> float:

@@ -191,3 +191,28 @@ obstacles:
   - circle: [29.0, 9.0, 1.5]
     height_m: 8.0
 """
+
+
+def check_child_plan(analysis, plan, vis, min_sep_m: float = 1.0, min_line_angle_rad=None):
+    """Every child target is an AND cell, seen exactly from both stations, within the total
+    station's range of both, at least `min_sep_m` apart (and, when given, spread by at least
+    `min_line_angle_rad` seen from the target station). Shared by the child-planning tests."""
+    import math
+
+    from cps_planner.core.visibility import sight_map
+
+    assert plan.valid, plan.reason
+    tg = plan.targets_xy
+    i, j = analysis.grid.world_to_cell(tg[:, 0], tg[:, 1])
+    assert plan.and_region.mask[j, i].all()
+    sp = sight_map(analysis, vis)
+    assert sp.line_of_sight(tg, plan.parent_xy).all()
+    assert sp.line_of_sight(tg, plan.target_xy).all()
+    for st in (plan.parent_xy, plan.target_xy):
+        d = np.hypot(*(tg - st).T)
+        assert (d >= vis.min_range_m).all() and (d <= vis.max_range_m).all()
+    n = tg.shape[0]
+    dd = np.hypot(*(tg[:, None] - tg[None]).transpose(2, 0, 1))
+    assert (dd[np.triu_indices(n, 1)] >= min_sep_m - 1e-9).all()
+    if min_line_angle_rad is not None:
+        assert math.degrees(plan.min_line_angle_rad) >= math.degrees(min_line_angle_rad) - 1e-6

@@ -8,7 +8,7 @@ from cps_msgs_py.grid import GridMap
 from cps_planner.core.child import (
     angles_between, ChildParams, pair_scores, plan_children)
 from cps_planner.core.maps import analyze
-from cps_planner.core.visibility import PlanningError, sight_map, VisibilityParams
+from cps_planner.core.visibility import PlanningError, VisibilityParams
 import planning_maps as pm
 
 P = np.array([20.0, 25.0])
@@ -25,20 +25,7 @@ def field():
 
 
 def _check_valid(a, plan, vis=VIS, min_sep=1.0):
-    """Every target is an AND cell, seen exactly from both stations, in range, apart."""
-    assert plan.valid, plan.reason
-    tg = plan.targets_xy
-    i, j = a.grid.world_to_cell(tg[:, 0], tg[:, 1])
-    assert plan.and_region.mask[j, i].all()
-    sp = sight_map(a, vis)
-    assert sp.line_of_sight(tg, plan.parent_xy).all()
-    assert sp.line_of_sight(tg, plan.target_xy).all()
-    for st in (plan.parent_xy, plan.target_xy):
-        d = np.hypot(*(tg - st).T)
-        assert (d >= vis.min_range_m).all() and (d <= vis.max_range_m).all()
-    n = tg.shape[0]
-    dd = np.hypot(*(tg[:, None] - tg[None]).transpose(2, 0, 1))
-    assert (dd[np.triu_indices(n, 1)] >= min_sep - 1e-9).all()
+    pm.check_child_plan(a, plan, vis, min_sep)
 
 
 def test_angle_dominant_pair_is_at_right_angles(field):

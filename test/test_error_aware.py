@@ -8,7 +8,7 @@ from cps_planner.core.child import ChildParams, ChildPlanner, plan_children
 from cps_planner.core.error_aware import default_model, placement_cost, prior_from
 from cps_planner.core.maps import analyze
 from cps_planner.core.planner import CpsPlanner, PlannerParams
-from cps_planner.core.visibility import PlanningError, sight_map, VisibilityParams
+from cps_planner.core.visibility import PlanningError, VisibilityParams
 import planning_maps as pm
 
 P = np.array([20.0, 25.0])
@@ -32,21 +32,7 @@ def _cost(plan, prior=None):
 
 
 def _check_valid(a, plan, vis=VIS, params=EA):
-    assert plan.valid, plan.reason
-    tg = plan.targets_xy
-    i, j = a.grid.world_to_cell(tg[:, 0], tg[:, 1])
-    assert plan.and_region.mask[j, i].all()
-    sp = sight_map(a, vis)
-    assert sp.line_of_sight(tg, plan.parent_xy).all()
-    assert sp.line_of_sight(tg, plan.target_xy).all()
-    for st in (plan.parent_xy, plan.target_xy):
-        d = np.hypot(*(tg - st).T)
-        assert (d >= vis.min_range_m).all() and (d <= vis.max_range_m).all()
-    n = tg.shape[0]
-    dd = np.hypot(*(tg[:, None] - tg[None]).transpose(2, 0, 1))
-    assert (dd[np.triu_indices(n, 1)] >= params.min_separation_m - 1e-9).all()
-    assert math.degrees(plan.min_line_angle_rad) >= math.degrees(
-        params.min_line_angle_rad) - 1e-6
+    pm.check_child_plan(a, plan, vis, params.min_separation_m, params.min_line_angle_rad)
 
 
 def test_error_aware_beats_eq2_on_predicted_error(field):

@@ -34,16 +34,12 @@ import numpy as np
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
+from cps_msgs_py.errors import FieldError
 from cps_planner.core.maps import nonzero2, unique_ints
 
 
-class GeodesicError(ValueError):
+class GeodesicError(FieldError):
     """Bad input to the geodesic solver; the message names the field and its value."""
-
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid {field_name!r} = {value!r}: {reason}')
 
 
 def auto_factor(n_traversable: int, max_nodes: int = 120_000) -> int:

@@ -57,6 +57,7 @@ import time
 
 import numpy as np
 
+from cps_msgs_py.errors import FieldError
 from cps_msgs_py.grid import FREE, GridMap, OCCUPIED, UNKNOWN
 
 _TWO_PI = 2.0 * math.pi
@@ -67,13 +68,10 @@ _PARAMS_FILE = 'mapper.json'
 _SCANS_DIR = 'scans'
 
 
-class MapperError(ValueError):
+class MapperError(FieldError):
     """Bad mapper input or parameter; the message names the field and its value."""
 
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid mapper field {field_name!r} = {value!r}: {reason}')
+    template = 'invalid mapper field {field!r} = {value!r}: {reason}'
 
 
 # -- parameters and results -----------------------------------------------------------------

@@ -24,6 +24,7 @@ import time
 
 import numpy as np
 
+from cps_msgs_py.errors import FieldError
 from cps_msgs_py.grid import GridMap
 from cps_planner.core.frontier import find_frontier, Frontier, FrontierParams
 from cps_planner.core.gain import expected_new_cells, GainParams, GainResult
@@ -31,13 +32,8 @@ from cps_planner.core.geodesic import auto_factor, geodesic, GeodesicField
 from cps_planner.core.maps import analyze, MapAnalysis, MapParams
 
 
-class PlanningError(ValueError):
+class PlanningError(FieldError):
     """Bad planner input or parameter; the message names the field and its value."""
-
-    def __init__(self, field_name: str, value, reason: str):
-        self.field = field_name
-        self.value = value
-        super().__init__(f'invalid {field_name!r} = {value!r}: {reason}')
 
 
 def _check(name: str, value, lo: float = 0.0, strict: bool = False, integer: bool = False):
