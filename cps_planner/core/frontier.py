@@ -5,7 +5,7 @@ cyan lines of Fig. 4; walls, red, are occupied cells 4-adjacent to known free ce
 fragments (8-connected) shorter than `min_fragment_m` are noise and dropped. (2) Candidate
 points scattered uniformly over the band of cells closer than `band_m` to a kept border cell
 that are traversable (clearance >= robot radius) and reachable from the robot. (3) K-means
-(scikit-learn, `n_init` fixed, `random_state=seed`) with
+(`kmeans`: k-means++ seeding and Lloyd iterations, `n_init` fixed, seeded) with
 k = clip(max(F, round(B / cluster_length_m)), 1, k_max), B the total length and F the number of
 the border fragments that have band points (so two distant fragments never share one
 centroid). (4) Each centroid snapped to its cluster's band point nearest to it: a valid cell
@@ -29,16 +29,61 @@ from scipy.spatial import cKDTree
 
 from cps_planner.core.maps import dilate_box, MapAnalysis, unique_ints
 
-_POOL = []  # lazily created threadpoolctl controller
+def kmeans(x: np.ndarray, k: int, n_init: int = 1, seed: int = 0, max_iter: int = 300,
+           tol: float = 1e-4):
+    """(labels (N,), centres (k, 2)) of K-means on the points `x` (N, d), N >= k >= 1:
+    greedy k-means++ seeding (2 + ln k trials per centre, as scikit-learn's), then Lloyd
+    iterations until the centres move by less than `tol` x the data's mean variance
+    (squared); an emptied cluster takes the point farthest from its centre. The best of
+    `n_init` runs (least inertia); deterministic given `seed`. Plain numpy: on the few
+    hundred band points this is ~10x cheaper than `sklearn.cluster.KMeans`, whose
+    per-call validation and threading dominate at this size."""
+    x = np.asarray(x, dtype=float)
+    n = x.shape[0]
+    k = int(min(max(k, 1), n))
+    rng = np.random.default_rng(seed)
+    thr = tol * float(np.var(x, axis=0).mean())
+    x2 = (x * x).sum(axis=1)
+    trials = 2 + int(math.log(k))
+    best = None
 
+    def d2_to(c):                                   # (N, len(c)) squared distances
+        return np.maximum(x2[:, None] - 2.0 * x @ c.T + (c * c).sum(axis=1)[None, :], 0.0)
 
-def _single_thread():
-    """Context limiting OpenMP to one thread: K-means on a few hundred points gains nothing
-    from threads, and on a loaded 2-core machine OpenMP spin-waits cost 10-100x."""
-    if not _POOL:
-        from threadpoolctl import ThreadpoolController
-        _POOL.append(ThreadpoolController())
-    return _POOL[0].limit(limits=1, user_api='openmp')
+    for _ in range(max(1, int(n_init))):
+        cent = np.empty((k, x.shape[1]))
+        cent[0] = x[rng.integers(n)]
+        closest = d2_to(cent[:1])[:, 0]
+        for c in range(1, k):
+            pot = closest.sum()
+            if pot <= 0.0:                          # every point sits on a centre
+                cand = rng.integers(n, size=trials)
+            else:
+                cum = np.cumsum(closest)
+                cand = np.minimum(np.searchsorted(cum, rng.random(trials) * pot), n - 1)
+            d = np.minimum(closest[:, None], d2_to(x[cand]))
+            pick = int(np.argmin(d.sum(axis=0)))
+            cent[c], closest = x[cand[pick]], d[:, pick]
+        for _ in range(max_iter):
+            d = d2_to(cent)
+            lab = np.argmin(d, axis=1)
+            cnt = np.bincount(lab, minlength=k)
+            new = np.stack([np.bincount(lab, x[:, a], minlength=k) for a in
+                            range(x.shape[1])], axis=1) / np.maximum(cnt, 1)[:, None]
+            for c in np.flatnonzero(cnt == 0):       # an emptied cluster: the worst point
+                far = int(np.argmax(d[np.arange(n), lab]))
+                new[c] = x[far]
+                d[far, lab[far]] = 0.0
+            shift = float(((new - cent) ** 2).sum())
+            cent = new
+            if shift <= thr:
+                break
+        d = d2_to(cent)
+        lab = np.argmin(d, axis=1)
+        inertia = float(d[np.arange(n), lab].sum())
+        if best is None or inertia < best[0]:
+            best = (inertia, lab, cent)
+    return best[1], best[2]
 
 
 @dataclass(frozen=True)
@@ -201,8 +246,6 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
                   params: FrontierParams | None = None, seed: int = 0) -> Frontier:
     """Border cells and K-means candidate cells (see the module docstring). `reachable`
     (h, w): traversable cells reachable from the robot."""
-    from sklearn.cluster import KMeans  # heavy import, only where clustering is used
-
     p = params or FrontierParams()
     res = analysis.resolution
     border, fragments, _, length, keep = _fragments(analysis, p.min_fragment_m)
@@ -250,10 +293,8 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     k = max(frag.size, int(round(used / p.cluster_length_m)))
     k = int(min(max(k, 1), p.k_max, s_ij.shape[0]))
     x = (s_ij + 0.5) * res
-    km = KMeans(n_clusters=k, n_init=p.kmeans_n_init, random_state=int(seed) % (2 ** 32))
-    with _single_thread():
-        cl = km.fit_predict(x)
-    cents = km.cluster_centers_ / res  # continuous cell coordinates
+    cl, cents = kmeans(x, k, p.kmeans_n_init, int(seed))
+    cents = cents / res  # continuous cell coordinates
     cands = []
     for c in range(k):
         members = s_ij[cl == c]

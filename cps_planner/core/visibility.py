@@ -34,7 +34,7 @@ import weakref
 import numpy as np
 from scipy import ndimage
 
-from cps_planner.core.maps import MapAnalysis, nonzero2, unique_ints
+from cps_planner.core.maps import dilate_box, MapAnalysis, nonzero2, unique_ints
 # the planning cores share one error type (defined with the parent planner), re-exported here
 from cps_planner.core.parent import PlanningError
 from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, TWO_PI
@@ -321,9 +321,9 @@ class SightMap:
         else:
             self.blocked = analysis.occupied[j0:j1, i0:i1]
         if margin_cells > 0:
-            from scipy import ndimage
-            self.blocked = ndimage.binary_dilation(
-                self.blocked, structure=np.ones((3, 3), bool), iterations=int(margin_cells))
+            # `margin_cells` 3 x 3 dilations = one square of half-side `margin_cells`
+            # (separable shifted ORs, several times cheaper than `ndimage.binary_dilation`)
+            self.blocked = dilate_box(self.blocked, int(margin_cells), int(margin_cells))
         self.offset_uv = np.array([self.window[2], self.window[0]], dtype=float)
         self._caster = None
         self._fans: dict = {}
