@@ -117,6 +117,7 @@ child_planner_node:
     min_separation_m: 1.0  # least distance between two children, m [0.0, 100.0]
     ts_min_range_m: 1.3  # total station shortest distance, m [0.0, 100.0]
     ts_max_range_m: 30.0  # total station working distance used for planning, m [1.0, 3000.0]
+    ts_range_margin_m: 0.4  # children are planned this far inside the working distance, for arrival and pose errors, m [0.0, 100.0]
     unknown_blocks_sight: true  # unknown cells block robot-to-robot sight
     subgoal_step_m: 3.0  # extra subgoal stations every this many m of path [0.1, 100.0]
     max_target_tries: 5  # candidates tried when one is unreachable with CPS [1, 100]

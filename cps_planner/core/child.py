@@ -311,6 +311,12 @@ class _Search:
     def _bearing(self, xy):
         return np.arctan2(xy[:, 1] - self.t[1], xy[:, 0] - self.t[0])
 
+    def _bearing_p(self, xy):
+        """Bearings from the current station P: the children must be spread seen from P
+        too, so that a parent that fails to be located at T can drive back and be located
+        at P again by a resection (a CPS step is undone only that way)."""
+        return np.arctan2(xy[:, 1] - self.p[1], xy[:, 0] - self.p[0])
+
     def _terms(self, xy, clearance):
         d = np.hypot(xy[:, 0] - self.t[0], xy[:, 1] - self.t[1])
         return child_terms(clearance, d, self.params)
@@ -345,9 +351,12 @@ class _Search:
         (modulo pi) from every placed child's; a resection needs children spread in angle."""
         if len(placed_xy) == 0 or self.params.min_line_angle_rad <= 0:
             return np.ones(xy.shape[0], dtype=bool)
-        gap = bearing_gap(self._bearing(xy)[:, None],
-                          self._bearing(np.asarray(placed_xy).reshape(-1, 2))[None, :])
-        return (np.minimum(gap, np.pi - gap) >= self.params.min_line_angle_rad).all(axis=1)
+        q = np.asarray(placed_xy).reshape(-1, 2)
+        ok = np.ones(xy.shape[0], dtype=bool)
+        for bearing in (self._bearing, self._bearing_p):
+            gap = bearing_gap(bearing(xy)[:, None], bearing(q)[None, :])
+            ok &= (np.minimum(gap, np.pi - gap) >= self.params.min_line_angle_rad).all(axis=1)
+        return ok
 
     def _clear_of(self, xy, placed_xy) -> np.ndarray:
         """(K,) bool: `xy` keeps min_separation_m from every placed child."""
@@ -457,8 +466,9 @@ class _Search:
             d2 = ((sxy[:, None, :] - sxy[None, :, :]) ** 2).sum(-1)
             m[~(allow_a[:, None] & allow_b[None, :])] = -np.inf
             m[d2 < self.params.min_separation_m ** 2] = -np.inf
-            gap = bearing_gap(s_bear[:, None], s_bear[None, :])
-            m[np.minimum(gap, np.pi - gap) < self.params.min_line_angle_rad] = -np.inf
+            for bear in (s_bear, self._bearing_p(sxy)):
+                gap = bearing_gap(bear[:, None], bear[None, :])
+                m[np.minimum(gap, np.pi - gap) < self.params.min_line_angle_rad] = -np.inf
             np.fill_diagonal(m, -np.inf)
             flat = int(np.argmax(m))
             if not np.isfinite(m.flat[flat]):
@@ -577,11 +587,12 @@ class _Search:
         return self._finish(targets, fixed, np.zeros((0, 2)))
 
     def _finish(self, targets, fixed, samples):
-        ang = angles_between(targets, self.t)[np.triu_indices(self.n, 1)]
-        if np.minimum(ang, np.pi - ang).min() < self.params.min_line_angle_rad - 1e-9:
-            return self._invalid('children too close in angle seen from the target station '
-                                 f'({np.degrees(np.minimum(ang, np.pi - ang).min()):.1f} deg '
-                                 f'< min_line_angle_rad)', targets, ~fixed, samples)
+        for where, station in (('target', self.t), ('current', self.p)):
+            ang = angles_between(targets, station)[np.triu_indices(self.n, 1)]
+            if np.minimum(ang, np.pi - ang).min() < self.params.min_line_angle_rad - 1e-9:
+                return self._invalid(f'children too close in angle seen from the {where} '
+                                     f'station ({np.degrees(np.minimum(ang, np.pi - ang).min()):.1f}'
+                                     ' deg < min_line_angle_rad)', targets, ~fixed, samples)
         d = np.hypot(targets[:, 0] - self.t[0], targets[:, 1] - self.t[1])
         term = self._terms(targets, self._clearance_at(targets))
         bear = self._bearing(targets)

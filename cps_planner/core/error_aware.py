@@ -108,10 +108,11 @@ class _ErrorAwareSearch:
             ok &= ok_each[ia] & ok_each[ib]
         d2 = ((sxy[ia] - sxy[ib]) ** 2).sum(-1)
         ok &= d2 >= self.pr.min_separation_m ** 2
-        ba, bb = s._bearing(sxy[ia]), s._bearing(sxy[ib])
-        gap = np.abs(ba - bb) % (2 * np.pi)
-        gap = np.minimum(gap, 2 * np.pi - gap)
-        ok &= np.minimum(gap, np.pi - gap) >= self.pr.min_line_angle_rad
+        for bearing in (s._bearing, s._bearing_p):     # spread seen from T and from P
+            ba, bb = bearing(sxy[ia]), bearing(sxy[ib])
+            gap = np.abs(ba - bb) % (2 * np.pi)
+            gap = np.minimum(gap, 2 * np.pi - gap)
+            ok &= np.minimum(gap, np.pi - gap) >= self.pr.min_line_angle_rad
         la, lb = s_lab == s.kid_labels[a_k], s_lab == s.kid_labels[b_k]
         fwd = la[ia] & lb[ib]
         rev = la[ib] & lb[ia]

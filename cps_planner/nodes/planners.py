@@ -83,6 +83,8 @@ CHILD = SHARED + [
     Param('ts_min_range_m', 1.3, 'total station shortest distance, m', (0.0, 100.0)),
     Param('ts_max_range_m', 30.0, 'total station working distance used for planning, m',
           (1.0, 3000.0)),
+    Param('ts_range_margin_m', 0.4, 'children are planned this far inside the working '
+          'distance, for arrival and pose errors, m', (0.0, 100.0)),
     Param('unknown_blocks_sight', True, 'unknown cells block robot-to-robot sight'),
     Param('subgoal_step_m', 3.0, 'extra subgoal stations every this many m of path',
           (0.1, 100.0)),
@@ -127,8 +129,8 @@ def build_planner(p, child: bool) -> CpsPlanner:
             child=ChildParams(d_target_m=p.d_target_m,
                               theta_target_rad=math.radians(p.theta_target_deg),
                               min_separation_m=p.min_separation_m, **cs),
-            visibility=VisibilityParams(min_range_m=p.ts_min_range_m,
-                                        max_range_m=p.ts_max_range_m,
+            visibility=VisibilityParams(min_range_m=p.ts_min_range_m + p.ts_range_margin_m,
+                                        max_range_m=p.ts_max_range_m - p.ts_range_margin_m,
                                         unknown_blocks_sight=p.unknown_blocks_sight),
             subgoal=SubgoalParams(max_step_m=p.subgoal_step_m),
             max_target_tries=p.max_target_tries)
