@@ -397,6 +397,7 @@ class _Engine:
         self.queue: list = []
         self.scans = self.cycle = self.retries = self.subgoal_retrievals = 0
         self.last_fix: dict = {}
+        self.last_paths: dict = {}     # robot -> the (N, 2) path it was last sent along
         self.stale: set = set()
         self.stations: list = []
         self.history: list = []
@@ -484,9 +485,9 @@ class _Engine:
         back = {r: self.last_fix[r] for r in sorted(self.stale) if r in self.last_fix}
         kids = {r: g for r, g in back.items() if r != self.parent}
         if kids:
-            self.queue += [Drive(kids, -1), Measure('points', -1)]
+            self.queue += [Drive(kids, -2), Measure('points', -1)]
         if self.parent in back:
-            self.queue += [Drive({self.parent: back[self.parent]}, -1),
+            self.queue += [Drive({self.parent: back[self.parent]}, -2),
                            Measure('resection', -1)]
 
     def finish(self, reason: str):
@@ -570,10 +571,28 @@ class _Engine:
     def drive(self, a: Drive):
         from cps_planner.core.parent import PlanningError
 
+        from cps_planner.core.cps_cycle import retrace
+
         t0 = time.perf_counter()
         ana = self.current_analysis()
         commanded, limit_s = [], 0.0
         for robot, goal in a.goals.items():
+            if a.step == -2:
+                # as coordinator_node: a robot not located again drives back along the path
+                # it came, from where its odometry (the truth here) puts it
+                last = self.last_paths.get(robot)
+                if last is None or len(last) < 2:
+                    continue
+                rb = self.team.robot(robot)
+                xy = retrace(last, (rb.x, rb.y))
+                rb.follow(xy, goal_id=str(len(commanded)), final_yaw=float(goal[2]))
+                self.last_paths[robot] = xy
+                self.stale.add(robot)
+                commanded.append(robot)
+                length = float(np.sum(np.hypot(*np.diff(xy, axis=0).T)))
+                limit_s = max(limit_s, max(length, 1.0) / self.co.speed_mps * 2.0
+                              + self.co.drive_slack_s)
+                continue
             start = self.est(robot) or self.last_fix.get(robot) or (0.0, 0.0, 0.0)
             try:
                 sp = self.planner.safe_path(ana, start[:2], goal[:2])
@@ -585,6 +604,7 @@ class _Engine:
                              f'{e}')
                 return
             xy = np.asarray(sp.xy, dtype=float)
+            self.last_paths[robot] = xy
             self.team.robot(robot).follow(xy, goal_id=str(len(commanded)),
                                           final_yaw=float(goal[2]) if len(xy) > 1 else None)
             self.stale.add(robot)
@@ -647,7 +667,8 @@ class _Engine:
             self.failure(f'measurement {a.program}: {message}')
             return
         if err is not None:
-            self.failure(f'localizer refused the {a.program} epoch: {err}')
+            self.failure(f'localizer refused the {a.program} epoch: {err}'
+                         + (f' (not measured {rejected})' if rejected else ''))
             return
         for r in who:
             self.last_fix[r] = self.est(r)

@@ -64,3 +64,21 @@ def cycle_actions(steps: list[PlanStep], children_now: dict, parent_name: str = 
         actions.append(Measure('resection', k))
     actions.append(Scan(len(steps) - 1))
     return actions
+
+
+def retrace(xy: np.ndarray, robot_xy) -> np.ndarray:
+    """The path `xy` (N, 2+) reversed from the point on it nearest to `robot_xy` (where the
+    robot's odometry puts it) back to the path's start: the way back a robot takes when it
+    was not located again after a move, known to be safe because it came that way."""
+    xy = np.asarray(xy, dtype=float)
+    q = np.asarray(robot_xy, dtype=float)[:2]
+    a, b = xy[:-1, :2], xy[1:, :2]
+    d = b - a
+    t = np.clip(np.einsum('ij,ij->i', q - a, d) / np.maximum(np.einsum('ij,ij->i', d, d),
+                                                            1e-12), 0.0, 1.0)
+    foot = a + t[:, None] * d
+    k = int(np.argmin(np.hypot(*(foot - q).T)))
+    tail = np.array(xy[k]).copy()
+    tail[:2] = foot[k]
+    head = np.concatenate([xy[:k + 1], tail[None, :]])
+    return head[::-1].copy()

@@ -31,7 +31,7 @@ from cps_msgs_py.node_utils import declare, Param, run
 from cps_msgs_py.pose import path_from_msg, path_to_msg, pose_from_msg, pose_stamped, \
     PoseError, stamp_to_ns
 from cps_msgs_py.topics import MAP_FRAME, SERVICES, topic
-from cps_planner.core.cps_cycle import cycle_actions, Drive, Measure, PlanStep, Scan
+from cps_planner.core.cps_cycle import retrace, cycle_actions, Drive, Measure, PlanStep, Scan
 
 PARAMS = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
@@ -56,20 +56,13 @@ def _values(msg) -> dict:
 
 
 def _retrace(xy: np.ndarray, driver: dict) -> np.ndarray:
-    """The path `xy` (N, 3) reversed from the point nearest to where the driver reports the
-    robot (its odometry; x_m/y_m in the driver status) back to the path's start."""
+    """`retrace` from where the driver reports the robot (its odometry; x_m/y_m in the
+    driver status); the whole path reversed when the status has no position."""
     try:
-        q = np.array([float(driver['x_m']), float(driver['y_m'])])
+        q = (float(driver['x_m']), float(driver['y_m']))
     except (KeyError, ValueError):
         return xy[::-1].copy()
-    a, b = xy[:-1, :2], xy[1:, :2]
-    d = b - a
-    t = np.clip(np.einsum('ij,ij->i', q - a, d) / np.maximum(np.einsum('ij,ij->i', d, d),
-                                                            1e-12), 0.0, 1.0)
-    foot = a + t[:, None] * d
-    k = int(np.argmin(np.hypot(*(foot - q).T)))
-    head = np.concatenate([xy[:k + 1], [[foot[k, 0], foot[k, 1], xy[k, 2]]]])
-    return head[::-1].copy()
+    return retrace(xy, q)
 
 
 class CoordinatorNode(Node):
