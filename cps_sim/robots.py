@@ -127,6 +127,7 @@ class SimClock:
 
 
 # -- robots ---------------------------------------------------------------------------------
+START_TOL_M = 0.5      # a path's first waypoint this close to the robot is where it stands
 @dataclass(frozen=True)
 class DriverStatus:
     """Driver state of one robot (what /<robot>/driver_status carries), with its true pose."""
@@ -196,7 +197,13 @@ class Robot:
     # -- commands --------------------------------------------------------------------------
     def follow(self, path_xy, goal_id: str = '', final_yaw: float | None = None):
         """Drive along the waypoints `path_xy` (M, 2) in `map` and stop at the last one, then
-        turn to `final_yaw` if given. A first waypoint at the current position is skipped."""
+        turn to `final_yaw` if given. A first waypoint at the current position is skipped.
+
+        A path of two or more waypoints whose first one lies within `START_TOL_M` of the
+        robot starts where the robot stands: planners start a path at the robot's estimated
+        position, which is off the truth by the localisation error, and a driver does not
+        drive to where it believes it already is (driving there could take it into a wall the
+        estimate keeps clear of)."""
         p = np.asarray(path_xy, dtype=float)
         if p.ndim != 2 or p.shape[1] != 2 or p.shape[0] < 1:
             raise SimParamError('path_xy', f'shape {p.shape}', 'must be (M >= 1, 2)')
@@ -206,6 +213,8 @@ class Robot:
             final_yaw = float(wrap_angle(check_finite('final_yaw', final_yaw)))
         self._path = p.copy()
         self._next = 0
+        if p.shape[0] >= 2 and math.hypot(p[0, 0] - self.x, p[0, 1] - self.y) <= START_TOL_M:
+            self._next = 1
         self._final_yaw = final_yaw
         self.goal_id = str(goal_id)
         self.state = 'moving'
