@@ -150,14 +150,19 @@ class CpsPlanner:
                     chosen = (rank, target)
                     break
                 ang = math.degrees(planner.child_planner.params.min_line_angle_rad)
-                reasons.append(f'candidate {rank} at ({target[0]:.2f}, {target[1]:.2f}) '
-                               f'(children >= {ang:.0f} deg apart): {sub.reason}')
+                reasons.append((ang, f'candidate {rank} at ({target[0]:.2f}, {target[1]:.2f}) '
+                                     f'(children >= {ang:.0f} deg apart): {sub.reason}'))
             if chosen is not None:
                 break
         stages['subgoal_ms'] = (time.perf_counter() - t0) * 1e3
         if chosen is None:
             stages['team_ms'] = stages['subgoal_ms']
-            why = '; '.join(reasons) or 'no eligible candidate'
+            # the reasons under the configured spread; the relaxed tries only add how many
+            first = [r for r in reasons if r[0] == reasons[0][0]] if reasons else []
+            why = '; '.join(r[1] for r in first) or 'no eligible candidate'
+            if len(reasons) > len(first):
+                why += (f' (and the same {len(first)} candidate(s) with the children down to '
+                        f'{reasons[-1][0]:.0f} deg apart: none reachable)')
             return 'unreachable', why, sub, None, None, (), {}, stages
         rank, target = chosen
         t1 = time.perf_counter()
