@@ -71,8 +71,10 @@ def test_same_seed_gives_the_same_campaign(world, full):
 
 def test_error_stays_within_the_predicted_sigma(full):
     """What holds per scan: error <= 4 sigma + 1 mm, and the predicted yaw sigma never
-    decreases. The position sigma sqrt(var_x + var_y) need not grow: the yaw error's lever
-    arm changes with the station, and it does shrink between some scans on these maps."""
+    falls below that of the first resection. Neither sigma need grow from scan to scan: the
+    yaw error's lever arm changes with the station, and a child that stays where it was
+    located from an earlier station carries that station's frame, without the noise of the
+    resections since, into the next resection."""
     res, _ = full
     h: list[ScanState] = list(res.history)
     assert h[0].predicted_sigma_m == 0.0 and h[0].error_m == pytest.approx(0.0, abs=1e-12)
@@ -82,7 +84,7 @@ def test_error_stays_within_the_predicted_sigma(full):
         assert math.hypot(s.est_xy[0] - s.true_xy[0], s.est_xy[1] - s.true_xy[1]) == \
             pytest.approx(s.error_m)
     yaw = [s.predicted_sigma_yaw_rad for s in h]
-    assert all(b >= a - 1e-15 for a, b in zip(yaw, yaw[1:])), yaw
+    assert yaw[0] == 0.0 and all(b >= yaw[1] * (1 - 1e-9) for b in yaw[1:]), yaw
     assert res.predicted_sigma_m == pytest.approx(h[-1].predicted_sigma_m)
     assert res.final_parent_error_m == pytest.approx(h[-1].error_m)
 
