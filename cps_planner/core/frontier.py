@@ -31,59 +31,79 @@ from cps_planner.core.maps import dilate_box, MapAnalysis, unique_ints
 
 def kmeans(x: np.ndarray, k: int, n_init: int = 1, seed: int = 0, max_iter: int = 300,
            tol: float = 1e-4):
-    """(labels (N,), centres (k, 2)) of K-means on the points `x` (N, d), N >= k >= 1:
-    greedy k-means++ seeding (2 + ln k trials per centre, as scikit-learn's), then Lloyd
-    iterations until the centres move by less than `tol` x the data's mean variance
-    (squared); an emptied cluster takes the point farthest from its centre. The best of
-    `n_init` runs (least inertia); deterministic given `seed`. Plain numpy: on the few
-    hundred band points this is ~10x cheaper than `sklearn.cluster.KMeans`, whose
-    per-call validation and threading dominate at this size."""
+    """(labels (N,), centres (k, d)) of K-means on the points `x` (N, d), N >= k >= 1: the
+    algorithm of `sklearn.cluster.KMeans(n_clusters=k, n_init=n_init, random_state=seed)`
+    (greedy k-means++ seeding with 2 + ln k trials per centre on the mean-centred data,
+    Lloyd iterations until the labels repeat or the centres move by at most `tol` x the mean
+    variance (squared), an emptied cluster taking the point farthest from its centre, the
+    best of `n_init` runs) with the same random stream, so the same clustering up to
+    floating-point ties. Plain numpy: on the few hundred band points of a cycle this is
+    ~10x cheaper than the estimator, whose validation and threading dominate at this size."""
     x = np.asarray(x, dtype=float)
     n = x.shape[0]
     k = int(min(max(k, 1), n))
-    rng = np.random.default_rng(seed)
-    thr = tol * float(np.var(x, axis=0).mean())
-    x2 = (x * x).sum(axis=1)
-    trials = 2 + int(math.log(k))
+    rs = np.random.RandomState(int(seed) % (2 ** 32))
+    mean = x.mean(axis=0)
+    xc = x - mean
+    thr = tol * float(np.var(xc, axis=0).mean())
+    x2 = (xc * xc).sum(axis=1)
+    trials = 2 + int(np.log(k))
+    rows = np.arange(n)
+
+    def sq_dist(c):                                  # (len(c), N), as sklearn's
+        d = -2.0 * (c @ xc.T)
+        d += (c * c).sum(axis=1)[:, None]
+        d += x2[None, :]
+        return np.maximum(d, 0.0, out=d)
+
+    def nearest(c):
+        return np.argmin((c * c).sum(axis=1)[None, :] - 2.0 * (xc @ c.T), axis=1)
+
     best = None
-
-    def d2_to(c):                                   # (N, len(c)) squared distances
-        return np.maximum(x2[:, None] - 2.0 * x @ c.T + (c * c).sum(axis=1)[None, :], 0.0)
-
     for _ in range(max(1, int(n_init))):
         cent = np.empty((k, x.shape[1]))
-        cent[0] = x[rng.integers(n)]
-        closest = d2_to(cent[:1])[:, 0]
+        cent[0] = xc[rs.choice(n, p=np.full(n, 1.0 / n))]
+        closest = sq_dist(cent[:1])[0]
+        pot = closest.sum()
         for c in range(1, k):
-            pot = closest.sum()
-            if pot <= 0.0:                          # every point sits on a centre
-                cand = rng.integers(n, size=trials)
-            else:
-                cum = np.cumsum(closest)
-                cand = np.minimum(np.searchsorted(cum, rng.random(trials) * pot), n - 1)
-            d = np.minimum(closest[:, None], d2_to(x[cand]))
-            pick = int(np.argmin(d.sum(axis=0)))
-            cent[c], closest = x[cand[pick]], d[:, pick]
+            cand = np.searchsorted(np.cumsum(closest), rs.uniform(size=trials) * pot)
+            cand = np.minimum(cand, n - 1)
+            d = np.minimum(closest[None, :], sq_dist(xc[cand]))
+            pots = d.sum(axis=1)
+            b = int(np.argmin(pots))
+            pot, closest, cent[c] = pots[b], d[b], xc[cand[b]]
+        old = np.full(n, -1)
+        strict = False
         for _ in range(max_iter):
-            d = d2_to(cent)
-            lab = np.argmin(d, axis=1)
-            cnt = np.bincount(lab, minlength=k)
-            new = np.stack([np.bincount(lab, x[:, a], minlength=k) for a in
-                            range(x.shape[1])], axis=1) / np.maximum(cnt, 1)[:, None]
-            for c in np.flatnonzero(cnt == 0):       # an emptied cluster: the worst point
-                far = int(np.argmax(d[np.arange(n), lab]))
-                new[c] = x[far]
-                d[far, lab[far]] = 0.0
+            lab = nearest(cent)
+            cnt = np.bincount(lab, minlength=k).astype(float)
+            sums = np.stack([np.bincount(lab, xc[:, a], minlength=k)
+                             for a in range(x.shape[1])], axis=1)
+            empty = np.flatnonzero(cnt == 0)
+            if empty.size:                           # the points farthest from their centres
+                dist = ((xc - cent[lab]) ** 2).sum(axis=1)
+                if dist.max() > 0:
+                    far = np.argpartition(dist, -empty.size)[:-empty.size - 1:-1]
+                    for e, f in zip(empty, far):
+                        sums[lab[f]] -= xc[f]
+                        sums[e] = xc[f]
+                        cnt[e], cnt[lab[f]] = 1.0, cnt[lab[f]] - 1.0
+            new = np.where(cnt[:, None] > 0, sums * (1.0 / np.maximum(cnt, 1e-300))[:, None],
+                           sums[int(np.argmax(cnt))] * (1.0 / cnt.max()))
             shift = float(((new - cent) ** 2).sum())
             cent = new
+            if np.array_equal(lab, old):
+                strict = True
+                break
             if shift <= thr:
                 break
-        d = d2_to(cent)
-        lab = np.argmin(d, axis=1)
-        inertia = float(d[np.arange(n), lab].sum())
+            old = lab
+        if not strict:
+            lab = nearest(cent)
+        inertia = float(((xc - cent[lab]) ** 2).sum())
         if best is None or inertia < best[0]:
             best = (inertia, lab, cent)
-    return best[1], best[2]
+    return best[1], best[2] + mean
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ Coordinates are continuous cell coordinates (u, v) = (column, row) with cell (i,
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -91,10 +92,18 @@ def wall_faces(blocked: np.ndarray, merge: bool = True):
     return verts.reshape(-1, 3), tris
 
 
-def fan_directions(n_rays: int) -> np.ndarray:
-    """(n_rays, 2) unit directions, ray r at angle 2*pi*r/n_rays (counter-clockwise from +u)."""
+@lru_cache(maxsize=32)
+def _fan_directions(n_rays: int) -> np.ndarray:
     ang = np.arange(n_rays) * (TWO_PI / n_rays)
-    return np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    out = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    out.flags.writeable = False
+    return out
+
+
+def fan_directions(n_rays: int) -> np.ndarray:
+    """(n_rays, 2) unit directions, ray r at angle 2*pi*r/n_rays (counter-clockwise from +u);
+    read-only (cached per ray count)."""
+    return _fan_directions(int(n_rays))
 
 
 class GridRayCaster:

@@ -392,8 +392,9 @@ class SightMap:
         o = self.xy_to_uv(xy)[0]
         r = self.fan(xy, max_range_m)
         n = r.shape[0]
-        du = pts_uv[:, 0].astype(np.float32) - np.float32(o[0])
-        dv = pts_uv[:, 1].astype(np.float32) - np.float32(o[1])
+        pts_uv = np.asarray(pts_uv, dtype=np.float32)
+        du = pts_uv[:, 0] - np.float32(o[0])
+        dv = pts_uv[:, 1] - np.float32(o[1])
         if dist_cells is None:
             dist_cells = np.hypot(du, dv)
         ang = np.arctan2(dv, du)
@@ -403,11 +404,13 @@ class SightMap:
         return (dist_cells <= r[lo % n]) & (dist_cells <= r[(lo + 1) % n])
 
     def disc_cells(self, comps, xy, max_range_m: float, min_range_m: float, stride: int):
-        """(rows, cols, labels, visible) of the traversable cells (component label > 0 in
+        """(rows, cols, labels, pts) of the traversable cells (component label > 0 in
         `comps`) of the lattice of rows and columns that are multiples of `stride` whose
-        centres lie at [min_range_m, max_range_m] from world `xy`, raster order; `visible`:
-        within the free range of both fan rays bracketing each (`visible_points`). Cached
-        per origin (a subgoal walk tries many targets from one station)."""
+        centres lie at [min_range_m, max_range_m] from world `xy` and are visible from it
+        (within the free range of both fan rays bracketing each, `visible_points`), raster
+        order; `pts` (N, 2) float32 their centres (u, v); then (rows, cols, labels) of all
+        those cells, visible or not. Cached per origin (a subgoal walk tries many targets
+        from one station, each only cutting the visible set)."""
         uv = self.xy_to_uv(xy)[0]
         key = (round(float(uv[0]), 6), round(float(uv[1]), 6), float(max_range_m),
                float(min_range_m), int(stride), id(comps))
@@ -435,11 +438,15 @@ class SightMap:
         d = np.hypot(cols + 0.5 - uv[0], rows + 0.5 - uv[1])
         keep = (d >= rmin) & (d <= rc)
         rows, cols, labels, d = rows[keep], cols[keep], labels[keep], d[keep]
-        pts = np.stack([cols + 0.5, rows + 0.5], axis=1).astype(np.float32)
+        pts = np.empty((rows.size, 2), np.float32)
+        pts[:, 0] = cols
+        pts[:, 1] = rows
+        pts += np.float32(0.5)
         vis = self.visible_points(xy, max_range_m, pts, d.astype(np.float32))
         if len(self._discs) > 32:
             self._discs.clear()
-        self._discs[key] = out = (rows, cols, labels, vis)
+        self._discs[key] = out = (rows[vis], cols[vis], labels[vis], pts[vis],
+                                  (rows, cols, labels))
         return out
 
     def visibility_field(self, xy, max_range_m: float, min_range_m: float = 0.0) -> np.ndarray:
@@ -697,16 +704,22 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
     if sight._caster is None:
         _ = sight.caster
         stages['sight_caster_ms'] = sight.build_ms
-    # the station P's lattice cells (traversable, within its range, P's sight tested once
-    # per station and cached), cut to T's range and the children's components
+    # the station P's visible lattice cells (traversable, within its range, P's sight
+    # tested once per station and cached), cut to T's range and the children's components
     t1 = time.perf_counter()
-    rows, cols, labels, vis_p = sight.disc_cells(comps, p, params.max_range_m,
-                                                 params.min_range_m, st)
+    rows, cols, labels, pts, every = sight.disc_cells(comps, p, params.max_range_m,
+                                                      params.min_range_m, st)
     stages['fan_parent_ms'] = ms_since(t1)
-    d2 = (cols + 0.5 - to[0]) ** 2 + (rows + 0.5 - to[1]) ** 2
-    ok = (d2 <= rmax * rmax) & (d2 >= rmin * rmin) & _label_ok(labels, reach_labels)
-    ok &= (rows >= j0) & (rows < j1) & (cols >= i0) & (cols < i1)   # float ties at the rim
-    rows, cols, labels, vis_p = rows[ok], cols[ok], labels[ok], vis_p[ok]
+
+    def in_range(rows, cols, labels):
+        d2 = (cols + 0.5 - to[0]) ** 2 + (rows + 0.5 - to[1]) ** 2
+        ok = (d2 <= rmax * rmax) & (d2 >= rmin * rmin) & _label_ok(labels, reach_labels)
+        ok &= (rows >= j0) & (rows < j1) & (cols >= i0) & (cols < i1)  # float ties, rim
+        return ok
+
+    ok = in_range(rows, cols, labels)
+    rows, cols, labels, pts = rows[ok], cols[ok], labels[ok], pts[ok]
+    any_in_range = rows.size > 0
     if include_xy is not None and st > 1:
         # cells of these points (robots standing there) tested one by one, off the lattice
         q = sight.xy_to_uv(include_xy)
@@ -720,23 +733,20 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
         ok = _label_ok(ql, reach_labels) & (dp2 <= rmax * rmax) & (dt2 <= rmax * rmax) & \
             (dp2 >= rmin * rmin) & (dt2 >= rmin * rmin)
         if ok.any():
+            any_in_range = True
             key = unique_ints(qj[ok] * (i1 + 1) + qi[ok])
             qr, qc = key // (i1 + 1), key % (i1 + 1)
-            rows = np.concatenate([rows, qr])
-            cols = np.concatenate([cols, qc])
-            labels = np.concatenate([labels, comps.labels[qr - cw[0], qc - cw[2]]])
             qpts = np.stack([qc + 0.5, qr + 0.5], axis=1).astype(np.float32)
-            vis_p = np.concatenate([vis_p, sight.visible_points(p, params.max_range_m, qpts)])
+            vis = sight.visible_points(p, params.max_range_m, qpts)
+            rows = np.concatenate([rows, qr[vis]])
+            cols = np.concatenate([cols, qc[vis]])
+            labels = np.concatenate([labels, comps.labels[qr[vis] - cw[0], qc[vis] - cw[2]]])
+            pts = np.concatenate([pts, qpts[vis]])
     stages['and_candidates_ms'] = ms_since(t0)
-    if rows.size == 0:
+    if rows.size == 0 and not (any_in_range or in_range(*every).any()):
         stages['and_region_ms'] = ms_since(t0)
         return _empty_region(sight, p, t, 'no traversable cell within the working distance '
                              'of both stations', stages)
-    rows, cols, labels = rows[vis_p], cols[vis_p], labels[vis_p]
-    pts = np.empty((rows.size, 2), dtype=np.float32)
-    pts[:, 0] = cols
-    pts[:, 1] = rows
-    pts += np.float32(0.5)
     t1 = time.perf_counter()
     ok = sight.visible_points(t, params.max_range_m, pts)
     stages['fan_target_ms'] = ms_since(t1)
