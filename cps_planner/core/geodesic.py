@@ -232,7 +232,8 @@ def _labelled_blocks(t: np.ndarray, f: int):
     boundary: per cell pair only on boundaries with a partial block, one edge per pair of
     full blocks. Returns (block_node (hb, wb): node of a full block, else -1;
     part_index (hb, wb): index into `part_nodes`, else -1; part_nodes (P, f, f): node of
-    each cell of a partial block, -1 off the mask; node uv (n, 2); edges a, b)."""
+    each cell of a partial block, -1 off the mask; node uv (n, 2); edges a, b; the number
+    of leading edges between two full blocks per direction E, S, SE, SW)."""
     h, w = t.shape
     hb, wb = -(-h // f), -(-w // f)
     cnt = _block_counts(t, f)
@@ -315,7 +316,7 @@ def _labelled_blocks(t: np.ndarray, f: int):
     a, b = a[ok], b[ok]
     key = unique_ints(np.minimum(a, b) * n + np.maximum(a, b))
     return (block_node, part_index, part_nodes, uv, np.concatenate(fa + [key // n]),
-            np.concatenate(fb + [key % n]))
+            np.concatenate(fb + [key % n]), [x.size for x in fa])
 
 
 def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int = 2,
@@ -346,7 +347,7 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
         g0.data *= resolution_m
         sn = int(ids[sj // f, si // f])
     else:
-        ids, part_index, part_nodes, uv, ua, ub = _labelled_blocks(t, f)
+        ids, part_index, part_nodes, uv, ua, ub, n_full = _labelled_blocks(t, f)
         sn = int(ids[sj // f, si // f])
         if sn < 0:
             sn = int(part_nodes[part_index[sj // f, si // f], sj % f, si % f])
@@ -357,14 +358,21 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
                           * resolution_m, 1e-9)
 
     if f >= 3:
-        wgt = weight(ua, ub)
-        # the symmetric CSR straight from the (unique) edge list: rows sorted, no duplicates
-        rows = np.concatenate([ua, ub])
-        order = np.argsort(rows, kind='stable')
-        indptr = np.zeros(n + 1, np.int64)
-        np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
-        g0 = sparse.csr_matrix((np.concatenate([wgt, wgt])[order],
-                                np.concatenate([ub, ua])[order], indptr), shape=(n, n))
+        # edges between two full blocks join block centres one block apart (side, corner):
+        # their lengths are two constants; only the edges with a partial block need uv
+        step = np.array([[f, 0.0], [f, f]])
+        side, diag = np.maximum(_dist(step[:, 0], step[:, 1], metric) * resolution_m, 1e-9)
+        nf = int(sum(n_full))
+        wgt = np.empty(ua.size)
+        wgt[:n_full[0] + n_full[1]] = side
+        wgt[n_full[0] + n_full[1]:nf] = diag
+        wgt[nf:] = weight(ua[nf:], ub[nf:])
+        # the symmetric CSR from the (unique) edge list by scipy's stable counting sort
+        # (COO -> CSR): rows sorted, no duplicates, int32 indices
+        i32 = np.int32 if n < 2 ** 31 - 1 else np.int64
+        g0 = sparse.csr_matrix((np.concatenate([wgt, wgt]),
+                                (np.concatenate([ua, ub]).astype(i32),
+                                 np.concatenate([ub, ua]).astype(i32))), shape=(n, n))
     # virtual source n: joined to the start's node and its neighbours by straight segments
     nb = _ring(g0, sn, rings)
     sw = np.maximum(_dist(uv[nb, 0] - si - 0.5, uv[nb, 1] - sj - 0.5, metric) * resolution_m,
@@ -373,7 +381,8 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
         (np.concatenate([g0.data, sw]),
          np.concatenate([g0.indices, nb]),
          np.concatenate([g0.indptr, [g0.indptr[-1] + nb.size]])), shape=(n + 1, n + 1))
-    dist = csgraph.dijkstra(g, directed=True, indices=n)[:n]
+    # one source as a list with min_only: the same distances, a cheaper code path
+    dist = csgraph.dijkstra(g, directed=True, indices=[n], min_only=True)[:n]
     return GeodesicField(factor=f, resolution_m=float(resolution_m), metric=metric,
                          start_uv=(si + 0.5, sj + 0.5), mask=t,
                          ids=ids.astype(np.int32), node_uv=uv, dist_m=dist, graph=g0,
