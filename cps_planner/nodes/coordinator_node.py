@@ -333,7 +333,9 @@ class CoordinatorNode(Node):
         ls = self.localizer_status or {}
         if stamp and ls.get('epoch_stamp_ns') == stamp.group(1) and \
                 ls.get('accepted') == 'False':
-            self.failure(f'localizer refused the {a.program} epoch: {ls.get("reason", "")}')
+            seen = res.message if 'not measured' in res.message else ''
+            self.failure(f'localizer refused the {a.program} epoch: {ls.get("reason", "")}'
+                         + (f' ({seen})' if seen else ''))
             return False
         who = self.pending['who']
         if all(self.est.get(r, (0, 0, 0, -1))[3] > self.pending['before'][r] for r in who):
