@@ -29,81 +29,27 @@ from scipy.spatial import cKDTree
 
 from cps_planner.core.maps import dilate_box, MapAnalysis, unique_ints
 
-def kmeans(x: np.ndarray, k: int, n_init: int = 1, seed: int = 0, max_iter: int = 300,
-           tol: float = 1e-4):
-    """(labels (N,), centres (k, d)) of K-means on the points `x` (N, d), N >= k >= 1: the
-    algorithm of `sklearn.cluster.KMeans(n_clusters=k, n_init=n_init, random_state=seed)`
-    (greedy k-means++ seeding with 2 + ln k trials per centre on the mean-centred data,
-    Lloyd iterations until the labels repeat or the centres move by at most `tol` x the mean
-    variance (squared), an emptied cluster taking the point farthest from its centre, the
-    best of `n_init` runs) with the same random stream, so the same clustering up to
-    floating-point ties. Plain numpy: on the few hundred band points of a cycle this is
-    ~10x cheaper than the estimator, whose validation and threading dominate at this size."""
-    x = np.asarray(x, dtype=float)
-    n = x.shape[0]
-    k = int(min(max(k, 1), n))
-    rs = np.random.RandomState(int(seed) % (2 ** 32))
-    mean = x.mean(axis=0)
-    xc = x - mean
-    thr = tol * float(np.var(xc, axis=0).mean())
-    x2 = (xc * xc).sum(axis=1)
-    trials = 2 + int(np.log(k))
-    rows = np.arange(n)
+_POOL: list = []
 
-    def sq_dist(c):                                  # (len(c), N), as sklearn's
-        d = -2.0 * (c @ xc.T)
-        d += (c * c).sum(axis=1)[:, None]
-        d += x2[None, :]
-        return np.maximum(d, 0.0, out=d)
 
-    def nearest(c):
-        return np.argmin((c * c).sum(axis=1)[None, :] - 2.0 * (xc @ c.T), axis=1)
+def _single_thread():
+    """Context limiting OpenMP to one thread: K-means on a few hundred points gains nothing
+    from threads, and on a loaded 2-core machine OpenMP spin-waits cost 10-100x."""
+    if not _POOL:
+        from threadpoolctl import ThreadpoolController
+        _POOL.append(ThreadpoolController())
+    return _POOL[0].limit(limits=1, user_api='openmp')
 
-    best = None
-    for _ in range(max(1, int(n_init))):
-        cent = np.empty((k, x.shape[1]))
-        cent[0] = xc[rs.choice(n, p=np.full(n, 1.0 / n))]
-        closest = sq_dist(cent[:1])[0]
-        pot = closest.sum()
-        for c in range(1, k):
-            cand = np.searchsorted(np.cumsum(closest), rs.uniform(size=trials) * pot)
-            cand = np.minimum(cand, n - 1)
-            d = np.minimum(closest[None, :], sq_dist(xc[cand]))
-            pots = d.sum(axis=1)
-            b = int(np.argmin(pots))
-            pot, closest, cent[c] = pots[b], d[b], xc[cand[b]]
-        old = np.full(n, -1)
-        strict = False
-        for _ in range(max_iter):
-            lab = nearest(cent)
-            cnt = np.bincount(lab, minlength=k).astype(float)
-            sums = np.stack([np.bincount(lab, xc[:, a], minlength=k)
-                             for a in range(x.shape[1])], axis=1)
-            empty = np.flatnonzero(cnt == 0)
-            if empty.size:                           # the points farthest from their centres
-                dist = ((xc - cent[lab]) ** 2).sum(axis=1)
-                if dist.max() > 0:
-                    far = np.argpartition(dist, -empty.size)[:-empty.size - 1:-1]
-                    for e, f in zip(empty, far):
-                        sums[lab[f]] -= xc[f]
-                        sums[e] = xc[f]
-                        cnt[e], cnt[lab[f]] = 1.0, cnt[lab[f]] - 1.0
-            new = np.where(cnt[:, None] > 0, sums * (1.0 / np.maximum(cnt, 1e-300))[:, None],
-                           sums[int(np.argmax(cnt))] * (1.0 / cnt.max()))
-            shift = float(((new - cent) ** 2).sum())
-            cent = new
-            if np.array_equal(lab, old):
-                strict = True
-                break
-            if shift <= thr:
-                break
-            old = lab
-        if not strict:
-            lab = nearest(cent)
-        inertia = float(((xc - cent[lab]) ** 2).sum())
-        if best is None or inertia < best[0]:
-            best = (inertia, lab, cent)
-    return best[1], best[2] + mean
+
+def kmeans(x: np.ndarray, k: int, n_init: int = 1, seed: int = 0):
+    """(labels (N,), centres (k, d)): scikit-learn's K-means of the points `x` (N, d) with
+    k clusters (k <= N), seeded."""
+    from sklearn.cluster import KMeans  # heavy import, only where clustering is used
+
+    km = KMeans(n_clusters=int(k), n_init=int(n_init), random_state=int(seed) % (2 ** 32))
+    with _single_thread():
+        labels = km.fit_predict(np.asarray(x, dtype=float))
+    return labels, km.cluster_centers_
 
 
 @dataclass(frozen=True)
