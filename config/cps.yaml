@@ -109,7 +109,7 @@ child_planner_node:
     free_thresh: 25  # cell value <= this is free [0, 100]
     occupied_thresh: 65  # cell value >= this is occupied [0, 100]
     robot_radius_m: 0.3  # clearance every robot needs, m [0.0, 5.0]
-    child_strategy: 'eq2'  # eq2 | random | angle_only | distance_only | error_aware
+    child_strategy: 'error_aware'  # error_aware | eq2 | random | angle_only | distance_only (eq2: the paper's Eq. 2)
     alpha_c: .nan  # Eq. 2 angle weight (NaN: from child_strategy)
     beta_c: .nan  # Eq. 2 distance weight (NaN: from child_strategy)
     d_target_m: 3.0  # Eq. 2 target distance D_t, m [0.0, 1000.0]

@@ -252,7 +252,7 @@ def main(argv=None) -> int:
     ap.add_argument('--children', type=int, default=2)
     ap.add_argument('--max-scans', type=int, default=0, help='0: until the planner is done')
     ap.add_argument('--parent-strategy', default='paper', choices=sorted(PARENT_STRATEGIES))
-    ap.add_argument('--child-strategy', default='eq2',
+    ap.add_argument('--child-strategy', default='error_aware',
                     choices=['eq2', 'random', 'angle_only', 'distance_only', 'error_aware'])
     ap.add_argument('--timeout-s', type=float, default=900.0, help='wall-clock limit')
     ap.add_argument('--no-record', action='store_true', help='do not write campaign.mcap')

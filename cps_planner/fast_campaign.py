@@ -208,7 +208,7 @@ def _coerce(where: str, param, value):
 
 def node_parameters(world, world_file: str, seed: int = 1, children: int = 2,
                     max_scans: int = 0, parent_strategy: str = 'paper',
-                    child_strategy: str = 'eq2', params: dict | None = None,
+                    child_strategy: str = 'error_aware', params: dict | None = None,
                     tables: dict | None = None) -> dict:
     """node name -> SimpleNamespace of its parameter values: the nodes' defaults, then what
     cps-campaign's `build_params` sets, then `params`.
@@ -752,7 +752,7 @@ class _Engine:
 
 
 def run_campaign(world_path_or_world, seed: int = 1, children: int = 2, max_scans: int = 0,
-                 parent_strategy: str = 'paper', child_strategy: str = 'eq2',
+                 parent_strategy: str = 'paper', child_strategy: str = 'error_aware',
                  params: dict | None = None, out_dir=None, progress=print,
                  report: bool = False) -> CampaignResult:
     """Run one whole campaign in this process and return its result.
@@ -829,7 +829,7 @@ def main(argv=None) -> int:
     ap.add_argument('--children', type=int, default=2)
     ap.add_argument('--max-scans', type=int, default=0, help='0: until the planner is done')
     ap.add_argument('--parent-strategy', default='paper', choices=sorted(PARENT_STRATEGIES))
-    ap.add_argument('--child-strategy', default='eq2', choices=sorted(CHILD_STRATEGIES))
+    ap.add_argument('--child-strategy', default='error_aware', choices=sorted(CHILD_STRATEGIES))
     ap.add_argument('--params', help='YAML of parameter overrides (node: ros__parameters:)')
     ap.add_argument('--out', help='folder for metrics.json and map.yaml')
     ap.add_argument('--report', action='store_true', help='also write report.png to --out')

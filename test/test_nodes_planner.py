@@ -12,9 +12,10 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from cps_msgs_py import qos
-from cps_msgs_py.grid import to_msg
+from cps_msgs_py.grid import from_msg, to_msg
 from cps_msgs_py.pose import path_from_msg, pose_from_msg, pose_stamped, pose_to_msg
-from cps_planner.core.planner import CpsPlanner, PlannerParams
+from cps_planner.fast_campaign import build_cps_planner
+from cps_planner.nodes.planners import CHILD, PARENT
 from cps_sim.world import load_world
 from ros_util import Client, Nodes, ROOT, ros_domain, wait_for
 
@@ -66,12 +67,24 @@ def planner(tmp_path_factory):
             nodes.stop_all(check=True)
 
 
+def _core_planner():
+    """The core planner as planner_node builds it from config/cps.yaml (its defaults)."""
+    from types import SimpleNamespace
+
+    def ns(table):
+        return SimpleNamespace(**{p.name.replace('.', '_'): p.default for p in table})
+    return build_cps_planner(ns(PARENT), ns(CHILD))
+
+
 def test_plan_agrees_with_core(planner):
     nodes, c, proc, grid, world, *_ = planner
     st = c.wait_message('/planner/status', 60, pred=lambda m: _vals(m)['state'] == 'planned')
     v = _vals(st)
     assert int(v['map_stamp_ns']) == MAP_STAMP
-    core = CpsPlanner(PlannerParams(), seed=1).plan(grid, world.start_xy, KIDS)
+    # the grid as the node receives it: serialised, the OccupancyGrid's resolution is float32
+    from rclpy.serialization import deserialize_message, serialize_message
+    wire = deserialize_message(serialize_message(to_msg(grid)), OccupancyGrid)
+    core = _core_planner().plan(from_msg(wire), world.start_xy, KIDS)
     assert core.state == 'planned'
     tgt = pose_from_msg(c.wait_message('/planner/parent_target', 10))
     best = core.parent.target_xy

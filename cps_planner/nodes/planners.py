@@ -74,7 +74,8 @@ PARENT = SHARED + [
           (0.0, 100.0)),
 ]
 CHILD = SHARED + [
-    Param('child_strategy', 'eq2', 'eq2 | random | angle_only | distance_only | error_aware'),
+    Param('child_strategy', 'error_aware', "error_aware | eq2 | random | angle_only | "
+          "distance_only (eq2: the paper's Eq. 2)"),
     Param('alpha_c', float('nan'), 'Eq. 2 angle weight (NaN: from child_strategy)'),
     Param('beta_c', float('nan'), 'Eq. 2 distance weight (NaN: from child_strategy)'),
     Param('d_target_m', 3.0, 'Eq. 2 target distance D_t, m', (0.0, 1000.0)),
