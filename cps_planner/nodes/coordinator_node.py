@@ -158,6 +158,14 @@ class CoordinatorNode(Node):
         else:
             self.deadline = ('wall', self.now_wall() + seconds)
 
+    def extend_sim_deadline(self, seconds: float):
+        """A sim-time deadline `seconds` from now, or the current sim-time deadline if that
+        is later: robots driving together all get their time (the longest path decides)."""
+        t = self.get_clock().now().nanoseconds + int(seconds * 1e9)
+        if self.deadline is not None and self.deadline[0] == 'sim':
+            t = max(t, self.deadline[1])
+        self.deadline = ('sim', t)
+
     def expired(self) -> bool:
         if self.deadline is None:
             return False
@@ -295,8 +303,8 @@ class CoordinatorNode(Node):
                 self.stale.add(robot)
                 length = float(np.sum(np.hypot(*np.diff(xy[:, :2], axis=0).T)))
                 self.pending[robot] = ('drive', length)
-                self.set_deadline(max(length, 1.0) / self.p.speed_mps * 2.0
-                                  + self.p.drive_slack_s, sim=True)
+                self.extend_sim_deadline(max(length, 1.0) / self.p.speed_mps * 2.0
+                                         + self.p.drive_slack_s)
                 done = False
             elif kind == 'drive':
                 st = self.driver.get(robot, {})
