@@ -71,8 +71,11 @@ def unique_ints(a) -> np.ndarray:
 
 def nonzero2(mask: np.ndarray):
     """(rows, cols) of the True cells of a 2-D mask in raster order: `np.nonzero` through
-    the flat indices, several times faster for sparse masks."""
-    return np.divmod(np.flatnonzero(mask), mask.shape[1])
+    the flat indices, several times faster for sparse masks (and a floor division and a
+    product instead of `np.divmod`, half its cost)."""
+    flat = np.flatnonzero(mask)
+    rows = flat // mask.shape[1]
+    return rows, flat - rows * mask.shape[1]
 
 
 def known_box(grid: GridMap, margin_cells: int = CROP_MARGIN_CELLS) -> CropBox:

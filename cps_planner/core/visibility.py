@@ -165,24 +165,28 @@ def window_contains(outer, inner) -> bool:
 WHOLE_BELOW_CELLS = 1_500_000
 
 
-def snap_window(win, bound, block: int = 128):
+def snap_window(win, bound, block: int = 128, whole_below: int | None = None):
     """`win` grown outwards to multiples of `block` cells, clipped to `bound` (so nearby
     queries share one cached structure); the whole `bound` when that has at most
-    WHOLE_BELOW_CELLS cells (one structure per map is then cheaper than several)."""
-    if (bound[1] - bound[0]) * (bound[3] - bound[2]) <= WHOLE_BELOW_CELLS:
+    `whole_below` (default WHOLE_BELOW_CELLS) cells (one structure per map is then cheaper
+    than several)."""
+    whole_below = WHOLE_BELOW_CELLS if whole_below is None else whole_below
+    if (bound[1] - bound[0]) * (bound[3] - bound[2]) <= whole_below:
         return bound
     return (max(bound[0], (win[0] // block) * block), min(bound[1], -(-win[1] // block) * block),
             max(bound[2], (win[2] // block) * block), min(bound[3], -(-win[3] // block) * block))
 
 
-def windowed(analysis, kind, need, bound, build, keep: int = 6):
+def windowed(analysis, kind, need, bound, build, keep: int = 6,
+             whole_below: int | None = None, block: int = 128):
     """The cached object of `kind` for `analysis` whose window contains `need`; otherwise
-    `build(window)` on `need` snapped outwards (within `bound`) is cached and returned."""
+    `build(window)` on `need` snapped outwards (within `bound`, see `snap_window`) is
+    cached and returned."""
     reg = cached_for(analysis, ('windows', kind), list)
     for win, obj in reg[::-1]:
         if window_contains(win, need):
             return obj
-    win = snap_window(need, bound)
+    win = snap_window(need, bound, block, whole_below)
     obj = build(win)
     reg.append((win, obj))
     del reg[:-keep]
@@ -239,13 +243,42 @@ def capped_clearance(analysis: MapAnalysis, rows, cols, cap_m: float) -> np.ndar
     """min(clearance, cap_m) (m) of the cells (rows, cols), clearance as
     `MapAnalysis.clearance_m` (centre distance to the nearest obstacle cell minus half a
     cell; cells off the grid count as obstacles). Uses the full layer when it has already
-    been computed, else small windows of radius cap_m (no distance transform)."""
+    been computed, else small windows of radius cap_m (no distance transform), each cell's
+    value kept per analysis and cap (the subgoal walk scores the same cells many times)."""
     rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
     cols = np.atleast_1d(np.asarray(cols, dtype=np.int64))
     if rows.size == 0:
         return np.zeros(0)
     if 'clearance_m' in analysis.__dict__ or not hasattr(analysis, 'obstacle'):
         return np.minimum(analysis.clearance_m[rows, cols], cap_m)
+    h, w = analysis.obstacle.shape
+    # values already computed on this analysis: sorted flat cell indices and their values
+    memo = cached_for(analysis, ('capped_clearance', float(cap_m)),
+                      lambda: [np.zeros(0, np.int64), np.zeros(0)])
+    ok = (rows >= 0) & (rows < h) & (cols >= 0) & (cols < w)
+    out = np.empty(rows.size)
+    flat = rows * w + cols
+    keys, vals = memo
+    pos = np.minimum(np.searchsorted(keys, flat), max(0, keys.size - 1))
+    known = ok & (keys[pos] == flat) if keys.size else np.zeros(rows.size, dtype=bool)
+    out[known] = vals[pos[known]]
+    todo = np.flatnonzero(~known & ok)
+    if todo.size:
+        # each distinct cell once (a segment's samples visit most cells two or three times)
+        new, inv = np.unique(flat[todo], return_inverse=True)
+        nv = _capped_clearance_windows(analysis, new // w, new % w, cap_m)
+        out[todo] = nv[inv]
+        k = np.concatenate([keys, new])
+        order = np.argsort(k, kind='stable')
+        memo[0], memo[1] = k[order], np.concatenate([vals, nv])[order]
+    off = np.flatnonzero(~ok)
+    if off.size:
+        out[off] = _capped_clearance_windows(analysis, rows[off], cols[off], cap_m)
+    return out
+
+
+def _capped_clearance_windows(analysis: MapAnalysis, rows, cols, cap_m: float) -> np.ndarray:
+    """`capped_clearance` of the cells (rows, cols) from windows of radius cap_m."""
     res = analysis.grid.resolution
     obst = analysis.obstacle
     h, w = obst.shape
@@ -260,11 +293,16 @@ def capped_clearance(analysis: MapAnalysis, rows, cols, cap_m: float) -> np.ndar
     if sel.size == 0:
         return out
     dj, di, d = _disc_offsets(r)
-    jj = rows[sel, None] + dj[None, :]
-    ii = cols[sel, None] + di[None, :]
-    inside = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
-    hit = ~inside
-    hit[inside] = obst[jj[inside], ii[inside]]
+    rs, cs = rows[sel], cols[sel]
+    if rs.min() >= r and rs.max() < h - r and cs.min() >= r and cs.max() < w - r:
+        # every disc inside the grid: one flat gather, no bounds masks
+        hit = obst.reshape(-1)[(rs * w + cs)[:, None] + (dj * w + di)[None, :]]
+    else:
+        jj = rs[:, None] + dj[None, :]
+        ii = cs[:, None] + di[None, :]
+        inside = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
+        hit = ~inside
+        hit[inside] = obst[jj[inside], ii[inside]]
     first = np.argmax(hit, axis=1)
     any_hit = hit[np.arange(sel.size), first]
     dist = np.where(any_hit, d[first], np.inf) * res - 0.5 * res
@@ -400,8 +438,10 @@ class SightMap:
         ang = np.arctan2(dv, du)
         ang *= np.float32(n / TWO_PI)
         lo = np.floor(ang).astype(np.int64)
-        # conservative: within the free range of both rays bracketing the point's bearing
-        return (dist_cells <= r[lo % n]) & (dist_cells <= r[(lo + 1) % n])
+        # conservative: within the free range of both rays bracketing the point's bearing.
+        # lo lies in [-n/2, n/2] (n >= 16), so negative indexing wraps as `lo % n` would,
+        # without an integer modulo per point (the largest part of this function's time)
+        return (dist_cells <= r[lo]) & (dist_cells <= r[lo + 1])
 
     def disc_cells(self, comps, xy, max_range_m: float, min_range_m: float, stride: int):
         """(rows, cols, labels, pts) of the traversable cells (component label > 0 in
@@ -717,6 +757,9 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
         ok &= (rows >= j0) & (rows < j1) & (cols >= i0) & (cols < i1)  # float ties, rim
         return ok
 
+    # P's cells are in raster order: only the rows of the lens window can be in range
+    a0, a1 = np.searchsorted(rows, [j0, j1])
+    rows, cols, labels, pts = rows[a0:a1], cols[a0:a1], labels[a0:a1], pts[a0:a1]
     ok = in_range(rows, cols, labels)
     rows, cols, labels, pts = rows[ok], cols[ok], labels[ok], pts[ok]
     any_in_range = rows.size > 0
