@@ -120,6 +120,11 @@ class Roadmap:
     piece_open: np.ndarray = None   # (pieces,) piece reaches a window edge inside the map
 
     @cached_property
+    def coo(self) -> sparse.coo_matrix:
+        """`matrix` as COO (each route query appends its start and goal edges to it)."""
+        return self.matrix.tocoo()
+
+    @cached_property
     def graph(self):
         """The roadmap as a networkx.Graph: nodes carry 'xy' (m), edges 'weight' (m)."""
         import networkx as nx
@@ -223,9 +228,10 @@ class SafePathPlanner:
                 continue
             own = np.repeat(np.arange(m), n)
             k = np.arange(own.size) - np.repeat(np.cumsum(n) - n, n)
-            t = (first[own] + k - a[own, ax]) / d[own, ax]
+            a_own, d_own, h_own = a[own], d[own], hair[own]
+            t = (first[own] + k - a_own[:, ax]) / d_own[:, ax]
             for side in (-1.0, 1.0):
-                pts.append(a[own] + d[own] * (t + side * hair[own])[:, None])
+                pts.append(a_own + d_own * (t + side * h_own)[:, None])
                 owners.append(own)
         return np.concatenate(pts), np.concatenate(owners)
 
@@ -234,6 +240,8 @@ class SafePathPlanner:
         j = np.floor(pts[:, 1]).astype(np.int64)
         h, w = layer.shape
         ok = (i >= 0) & (i < w) & (j >= 0) & (j < h)
+        if ok.all():
+            return layer[j, i]
         out = np.full(pts.shape[0], outside, dtype=layer.dtype)
         out[ok] = layer[j[ok], i[ok]]
         return out
@@ -246,9 +254,13 @@ class SafePathPlanner:
         pts, owner = self._samples(a, b)
         ok = self._cell_values(pts, self.analysis.traversable, False)
         if min_clearance_m is not None:
-            cells = np.floor(pts[ok]).astype(np.int64)
-            c = capped_clearance(self.analysis, cells[:, 1], cells[:, 0], min_clearance_m)
-            ok[np.flatnonzero(ok)[c < min_clearance_m - 1e-9]] = False
+            # the clearance only of the samples of segments that no blocked cell fails yet
+            failed = np.bincount(owner[~ok], minlength=a.shape[0]) > 0
+            sel = np.flatnonzero(ok & ~failed[owner])
+            if sel.size:
+                cells = np.floor(pts[sel]).astype(np.int64)
+                c = capped_clearance(self.analysis, cells[:, 1], cells[:, 0], min_clearance_m)
+                ok[sel[c < min_clearance_m - 1e-9]] = False
         bad = np.bincount(owner[~ok], minlength=a.shape[0])
         return bad == 0
 
@@ -501,9 +513,8 @@ class SafePathPlanner:
         v = rm.nodes_uv.shape[0]
         if v == 0:
             return None, True
-        joined = []
-        extra_r, extra_c, extra_w = [], [], []
-        for end, node in ((s_uv, v), (g_uv, v + 1)):
+        joined, weights = [], []
+        for end in (s_uv, g_uv):
             d = np.hypot(*(rm.nodes_uv - end).T)
             found = False
             for k in (self.params.connect_k, 4 * self.params.connect_k):
@@ -517,19 +528,21 @@ class SafePathPlanner:
                 return None, True
             near = near[ok]
             joined.append(near)
-            w = np.maximum(d[near], 1e-6)
-            extra_r += [np.full(near.size, node), near]
-            extra_c += [near, np.full(near.size, node)]
-            extra_w += [w, w]
-        base = rm.matrix.tocoo()
-        mat = sparse.coo_matrix((np.concatenate([base.data] + extra_w),
-                                 (np.concatenate([base.row] + extra_r),
-                                  np.concatenate([base.col] + extra_c))),
-                                shape=(v + 2, v + 2)).tocsr()
+            weights.append(np.maximum(d[near], 1e-6))
         if not set(rm.piece[joined[0]].tolist()) & set(rm.piece[joined[1]].tolist()):
             grow = rm.piece_open[rm.piece[joined[0]]].any() and \
                 rm.piece_open[rm.piece[joined[1]]].any()
             return None, bool(grow)
+        # the roadmap plus the start (node v) and goal (v + 1) edges, only when they can meet
+        base = rm.coo
+        r = [base.row]
+        c = [base.col]
+        for node, near in ((v, joined[0]), (v + 1, joined[1])):
+            r += [np.full(near.size, node), near]
+            c += [near, np.full(near.size, node)]
+        w = [base.data, weights[0], weights[0], weights[1], weights[1]]
+        mat = sparse.coo_matrix((np.concatenate(w), (np.concatenate(r), np.concatenate(c))),
+                                shape=(v + 2, v + 2)).tocsr()
         dist, pred = csgraph.dijkstra(mat, directed=False, indices=v, return_predecessors=True)
         if not np.isfinite(dist[v + 1]):
             return None, True
@@ -642,7 +655,10 @@ def safe_path(analysis: MapAnalysis, start_xy, goal_xy,
 def move_caster(analysis: MapAnalysis, need=None) -> tuple:
     """(caster, offset_uv, window): a ray caster over the non-traversable cells of a window
     containing `need` (default: the known area; outside the window counts as blocked), for
-    exact segment checks of many segments at once; cached per analysis and window."""
+    exact segment checks of many segments at once; cached per analysis and window. The
+    window is `need` snapped to 32-cell blocks also on small maps: its users (the subgoal
+    route's corridor) need a small part of the known area, and the caster's cost (faces,
+    BVH) follows its window."""
     bound = known_window(analysis) or (0, 0, 0, 0)
     need = bound if need is None else need
 
@@ -650,4 +666,4 @@ def move_caster(analysis: MapAnalysis, need=None) -> tuple:
         j0, j1, i0, i1 = win
         return (GridRayCaster(~analysis.traversable[j0:j1, i0:i1]),
                 np.array([i0, j0], dtype=float), win)
-    return windowed(analysis, 'move', need, bound, build)
+    return windowed(analysis, 'move', need, bound, build, whole_below=0, block=32)
