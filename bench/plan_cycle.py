@@ -24,8 +24,13 @@ stage the median over the cycles, 0 where a stage did not run), the states' know
 the plan outcomes and the 1-minute load average at the end. Wall times on a 2-core machine
 shared with other jobs are pessimistic: compare the CPU figures when the load is high.
 
+The planner is the one planner_node runs: built from the parent and child planner nodes'
+parameter tables (their defaults, which config/cps.yaml holds; child strategy error_aware),
+as `cps_planner.fast_campaign.build_cps_planner` does; `--core-defaults` times the core's own
+defaults instead (`CpsPlanner()`, Eq. 2 children).
+
 Run: .venv/bin/python bench/plan_cycle.py --map worlds/default_campus.yaml [--cycles 30]
-     [--scale 5] [--seed 1] [--steps 12]
+     [--scale 5] [--seed 1] [--steps 12] [--core-defaults]
 """
 from __future__ import annotations
 
@@ -64,13 +69,30 @@ def scaled_truth(grid: GridMap, start_xy, k: int):
     return g, (float(x), float(y))
 
 
-def explore(truth: GridMap, start_xy, steps: int, range_m: float, seed: int):
+def make_planner(seed: int, core_defaults: bool = False) -> CpsPlanner:
+    """planner_node's planner (the nodes' parameter defaults) or the core's defaults."""
+    if core_defaults:
+        return CpsPlanner(seed=seed)
+    from types import SimpleNamespace
+
+    from cps_planner.fast_campaign import build_cps_planner
+    from cps_planner.nodes.planners import CHILD, PARENT
+
+    def ns(table):
+        v = {p.name.replace('.', '_'): p.default for p in table}
+        v['seed'] = int(seed)
+        return SimpleNamespace(**v)
+    return build_cps_planner(ns(PARENT), ns(CHILD))
+
+
+def explore(truth: GridMap, start_xy, steps: int, range_m: float, seed: int,
+            core_defaults: bool = False):
     """States (known grid, parent xy, children xy) of a short simulated campaign."""
     known = reveal(truth, start_xy, range_m)
     parent = np.asarray(start_xy, float)
     kids = place_children(known, start_xy)
     states, outcome = [(known, parent, kids)], 'steps'
-    planner = CpsPlanner(seed=seed)
+    planner = make_planner(seed, core_defaults)
     for _ in range(steps - 1):
         c = planner.plan(known, parent, kids)
         if c.state != 'planned':
@@ -92,6 +114,8 @@ def main(argv=None):
     ap.add_argument('--steps', type=int, default=12, help='exploration states (at most)')
     ap.add_argument('--reveal-range-m', type=float, default=None,
                     help='scanner range of the simulated exploration (default 20 m x scale)')
+    ap.add_argument('--core-defaults', action='store_true',
+                    help="the core's default parameters instead of planner_node's")
     a = ap.parse_args(argv)
     if a.cycles < 1 or a.scale < 1 or a.steps < 1:
         raise SystemExit('--cycles, --scale and --steps must be >= 1')
@@ -101,18 +125,18 @@ def main(argv=None):
     truth, start = scaled_truth(world.grid, world.start_xy, a.scale)
     range_m = a.reveal_range_m or 20.0 * a.scale
     t0 = time.perf_counter()
-    states, outcome = explore(truth, start, a.steps, range_m, a.seed)
+    states, outcome = explore(truth, start, a.steps, range_m, a.seed, a.core_defaults)
     explore_s = time.perf_counter() - t0
     for k, (g, p, kids) in enumerate(states):
         print(f'state {k}: known {int((g.data >= 0).sum())} cells, parent '
               f'({p[0]:.1f}, {p[1]:.1f}), children {np.round(kids, 1).tolist()}')
     print(f'exploration: {len(states)} states in {explore_s:.1f} s ({outcome})')
     for g, p, kids in (states[0], states[-1]):   # warm-up: imports, Open3D start-up
-        CpsPlanner(seed=a.seed).plan(g, p, kids)
+        make_planner(a.seed, a.core_defaults).plan(g, p, kids)
     totals, cpus, stages, results = [], [], [], []
     for k in range(a.cycles):
         g, p, kids = states[k * len(states) // a.cycles]
-        planner = CpsPlanner(seed=a.seed)
+        planner = make_planner(a.seed, a.core_defaults)
         c0, t0 = time.process_time(), time.perf_counter()
         c = planner.plan(g, p, kids)
         totals.append((time.perf_counter() - t0) * 1e3)
@@ -126,6 +150,7 @@ def main(argv=None):
     out = {
         'map': Path(a.map).stem, 'cells': int(truth.data.size), 'shape': list(truth.shape),
         'scale': a.scale, 'seed': a.seed, 'cycles': a.cycles, 'states': len(states),
+        'planner': 'core defaults' if a.core_defaults else 'planner_node parameters',
         'reveal_range_m': range_m, 'exploration': outcome,
         'p50_ms': round(float(np.percentile(totals, 50)), 1),
         'p95_ms': round(float(np.percentile(totals, 95)), 1),
