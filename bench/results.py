@@ -85,6 +85,7 @@ def jobs_for(experiments, seeds: int, maps_seeds: int) -> list[dict]:
             for m in map_files():
                 for p in ('paper', 'nearest_frontier'):
                     add(m, p, 'eq2', 2, s)
+                add(m, 'paper', 'error_aware', 2, s)    # the product's defaults
     return list(out.values())
 
 
@@ -478,6 +479,23 @@ def report_tables(results, experiments) -> tuple[dict, dict]:
              'nearest_frontier: reached 0.99', 'nearest_frontier: scans to 0.99',
              'ratio (medians)', 'paper: travel, m', 'nearest_frontier: travel, m',
              'paper: coverage', 'nearest_frontier: coverage'], rows)
+    if 'maps' in experiments:
+        rows = []
+        for w in [m.stem for m in map_files()]:
+            r = stats_row(group(results, world=w, parent='paper', child='error_aware',
+                                children=2))
+            if r['n'] == 0:
+                continue
+            nums[f'maps_default_{w}'] = r
+            rows.append([w, r['n'], f'{r["finished"]}/{r["n"]}',
+                         f'{r["reached_099"]}/{r["n"]}', fmt(r['scans_099']),
+                         fmt(r['scans']), fmt(r['travel']), fmt(r['error'], 1e3, 1),
+                         fmt(r['error_ppm'], 1, 1), fmt(r['coverage'], 1, 3),
+                         fmt(r['wall'], 1, 0)])
+        tabs['maps_default'] = table(
+            ['map', 'seeds', 'finished', 'reached 0.99', 'scans to 0.99', 'scans (end)',
+             'parent travel, m', 'final error, mm', 'error / travel, ppm', 'coverage',
+             'wall, s (fast engine)'], rows)
     rows = []
     for k in sorted(results):
         m = results[k]
@@ -701,9 +719,11 @@ With the paper's alpha = 0.01, `min_travel` would pick by clearance alone, not b
 | `error_aware` | none: least predicted parent error | ours |
 
 Every child strategy keeps the same constraints: the AND region (visible from both
-stations, 1.3–30 m from each, reachable), 1 m between children, and lines of sight from the
-new station at least 20 deg apart (modulo 180 deg; the localizer refuses near-collinear
-resections). `error_aware` (`cps_planner/core/error_aware.py`) scores placements with the
+stations, 1.7–29.6 m from each: the total station's 1.3–30 m less a 0.4 m margin for
+arrival errors, reachable), 1 m between children, and lines of sight at least 20 deg apart
+(modulo 180 deg) seen from the new station and from the current one (the localizer refuses
+near-collinear resections, and a parent not located at the new station is resected again at
+the current one). `error_aware` (`cps_planner/core/error_aware.py`) scores placements with the
 planning error model (`ErrorModel.predict_batch`, the localizer's own linearisation) from the
 parent's current covariance: cost = sqrt(DRMS² + (10 m · sigma_yaw)²) after the step (a
 heading error is carried 10 m into the next step); all valid pairs of <= 60 sampled AND cells
@@ -824,6 +844,21 @@ scans: the parent planner chose the same target again and again because its expe
 area S (a 2D ray cast with unknown as free) stays above `min_gain_cells` while the 3D scan
 from there never shows those cells; nothing in Eq. 1 remembers a target already scanned.
 
+### The product's defaults on every map: `paper` parent, `error_aware` children
+
+What `cps-campaign --world MAP` runs without options (section 4 above uses Eq. 2 children, as
+the paper does). *finished*: the planner ended the campaign (nothing left worth a scan);
+the others failed (5 retries in a row, listed below) or hit the {{max_scans}}-scan guard.
+
+{{table_maps_default}}
+
+`willow_office` cannot reach coverage 0.99 with a 0.3 m robot on a scanned map: 8 % of its
+truly reachable free space (the coverage denominator) lies behind passages that a 0.30 m
+robot fits through but a 0.35 m one does not (reachable area at 0.35 m: 0.918 of that at
+0.30 m; `rmf_clinic` 0.998, the other maps >= 0.998). A scanned wall one 0.1 m cell thicker
+than the truth, from range noise or a few cm of pose error, closes such a door in the map,
+and the planner never plans through it.
+
 ## Campaigns that did not finish ({{n_failed}})
 
 {{table_failed}}
@@ -842,7 +877,7 @@ from there never shows those cells; nothing in Eq. 1 remembers a target already 
   because with beta = 0 it ignores S completely and takes many small steps.
 - **Subgoal retrievals.** {{parent_paper.subgoals}} per campaign with `paper` against the
   paper's 4: most likely because our world puts more buildings between far targets (the
-  children's AND region must also be reachable by the children and 1.3–30 m from both
+  children's AND region must also be reachable by the children and 1.7–29.6 m from both
   stations); we have not measured this against the paper's world, which is not available.
 - **Random child placement (a)** is not clearly worse than (b) here; see section 2: the
   paper's noise model and its random draws are not given; ours draws valid placements only
