@@ -5,7 +5,7 @@ cyan lines of Fig. 4; walls, red, are occupied cells 4-adjacent to known free ce
 fragments (8-connected) shorter than `min_fragment_m` are noise and dropped. (2) Candidate
 points scattered uniformly over the band of cells closer than `band_m` to a kept border cell
 that are traversable (clearance >= robot radius) and reachable from the robot. (3) K-means
-(`kmeans`: k-means++ seeding and Lloyd iterations, `n_init` fixed, seeded) with
+(scikit-learn's `KMeans`, `n_init` fixed, `random_state=seed`) with
 k = clip(max(F, round(B / cluster_length_m)), 1, k_max), B the total length and F the number of
 the border fragments that have band points (so two distant fragments never share one
 centroid). (4) Each centroid snapped to its cluster's band point nearest to it: a valid cell
