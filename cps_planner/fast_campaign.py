@@ -38,7 +38,8 @@ import numpy as np
 
 from cps_msgs_py.errors import FieldError
 from cps_planner.campaign import PARENT_STRATEGIES
-from cps_planner.core.cps_cycle import cycle_actions, Drive, Measure, PlanStep, Scan
+from cps_planner.core.cps_cycle import (cycle_actions, Drive, Measure, PlanStep,
+                                         recovery_actions, retrace, Scan)
 
 TIMING_KEYS = ('wall_s', 'plan_ms_p50', 'plan_ms_p95', 'time_s')   # differ run to run
 NODES = ('world_node', 'total_station_node', 'laser_scanner_node', 'localizer_node',
@@ -482,13 +483,7 @@ class _Engine:
         if self.retries > self.co.max_retries:
             self.phase = 'failed'
             return
-        back = {r: self.last_fix[r] for r in sorted(self.stale) if r in self.last_fix}
-        kids = {r: g for r, g in back.items() if r != self.parent}
-        if kids:
-            self.queue += [Drive(kids, -2), Measure('points', -1)]
-        if self.parent in back:
-            self.queue += [Drive({self.parent: back[self.parent]}, -2),
-                           Measure('resection', -1)]
+        self.queue = recovery_actions(self.stale, self.last_fix, self.parent)
 
     def finish(self, reason: str):
         self.phase, self.reason = 'finished', reason
@@ -570,8 +565,6 @@ class _Engine:
     # -- actions -----------------------------------------------------------------------------
     def drive(self, a: Drive):
         from cps_planner.core.parent import PlanningError
-
-        from cps_planner.core.cps_cycle import retrace
 
         t0 = time.perf_counter()
         ana = self.current_analysis()

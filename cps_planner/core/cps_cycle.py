@@ -82,3 +82,19 @@ def retrace(xy: np.ndarray, robot_xy) -> np.ndarray:
     tail[:2] = foot[k]
     head = np.concatenate([xy[:k + 1], tail[None, :]])
     return head[::-1].copy()
+
+
+def recovery_actions(stale, last_fix: dict, parent_name: str = 'parent') -> list:
+    """After a failed action: the robots in `stale` (moved, not located again since) that
+    have a last fix in `last_fix` (robot -> (x, y, yaw)) drive back there along their last
+    paths (Drive step -2) and are located again - the children first (measure-points from
+    the parent's station, which saw them there), then the parent (resection). Empty when
+    nobody needs to move."""
+    back = {r: last_fix[r] for r in sorted(stale) if r in last_fix}
+    kids = {r: g for r, g in back.items() if r != parent_name}
+    out = []
+    if kids:
+        out += [Drive(kids, -2), Measure('points', -1)]
+    if parent_name in back:
+        out += [Drive({parent_name: back[parent_name]}, -2), Measure('resection', -1)]
+    return out

@@ -31,7 +31,8 @@ from cps_msgs_py.node_utils import declare, Param, run
 from cps_msgs_py.pose import path_from_msg, path_to_msg, pose_from_msg, pose_stamped, \
     PoseError, stamp_to_ns
 from cps_msgs_py.topics import MAP_FRAME, SERVICES, topic
-from cps_planner.core.cps_cycle import retrace, cycle_actions, Drive, Measure, PlanStep, Scan
+from cps_planner.core.cps_cycle import (cycle_actions, Drive, Measure, PlanStep,
+                                         recovery_actions, retrace, Scan)
 
 PARAMS = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
@@ -470,16 +471,10 @@ class CoordinatorNode(Node):
             return
         # robots that moved and were not located again go back to where they were last
         # located (visible from the parent's current station by construction), then replan
-        back = {r: self.last_fix[r] for r in sorted(self.stale) if r in self.last_fix}
-        self.queue = []
-        kids = {r: g for r, g in back.items() if r != self.parent}
-        if kids:
-            self.queue += [Drive(kids, -2), Measure('points', -1)]
-        if self.parent in back:
-            self.queue += [Drive({self.parent: back[self.parent]}, -2),
-                           Measure('resection', -1)]
+        self.queue = recovery_actions(self.stale, self.last_fix, self.parent)
         if self.queue:
             self.phase = 'running'
+            back = [r for r in sorted(self.stale) if r in self.last_fix]
             self.log('returning ' + ', '.join(back) + ' to their last known positions')
         elif isinstance(failed, Scan):
             # nobody moved: the parent stands at the target, take the scan again
