@@ -232,6 +232,14 @@ def _plt():
     return plt
 
 
+def _save(plt, fig, docs: Path, name: str) -> str:
+    """Lay out, write docs/name and close the figure; returns the name."""
+    fig.tight_layout()
+    fig.savefig(docs / name, dpi=110)
+    plt.close(fig)
+    return name
+
+
 def fig_parent(results, docs: Path) -> str:
     plt = _plt()
     fig, ax = plt.subplots(1, 2, figsize=(11, 4))
@@ -257,11 +265,7 @@ def fig_parent(results, docs: Path) -> str:
     ax[1].set_xlabel('parent travel, m (median)')
     ax[1].set_ylabel('coverage (median)')
     ax[1].set_title('coverage against parent travel')
-    fig.tight_layout()
-    name = 'fig_parent_strategies.png'
-    fig.savefig(docs / name, dpi=110)
-    plt.close(fig)
-    return name
+    return _save(plt, fig, docs, 'fig_parent_strategies.png')
 
 
 def fig_child(results, docs: Path) -> str:
@@ -287,11 +291,7 @@ def fig_child(results, docs: Path) -> str:
         a.grid(alpha=0.3, which='both')
     ax[0].set_ylabel('accumulated parent error, mm (median, min-max)')
     ax[0].legend()
-    fig.tight_layout()
-    name = 'fig_child_strategies_error.png'
-    fig.savefig(docs / name, dpi=110)
-    plt.close(fig)
-    return name
+    return _save(plt, fig, docs, 'fig_child_strategies_error.png')
 
 
 def angle_sweep():
@@ -336,11 +336,7 @@ def fig_angles(results, docs: Path) -> str:
     ax[1].set_title('error model: DRMS + 10 m x sigma_yaw')
     ax[1].legend()
     ax[1].grid(alpha=0.3, which='both')
-    fig.tight_layout()
-    name = 'fig_resection_angles.png'
-    fig.savefig(docs / name, dpi=110)
-    plt.close(fig)
-    return name
+    return _save(plt, fig, docs, 'fig_resection_angles.png')
 
 
 def fig_children(results, docs: Path) -> str:
@@ -364,11 +360,7 @@ def fig_children(results, docs: Path) -> str:
         a.set_xticks(N_CHILDREN)
         a.legend()
         a.grid(alpha=0.3)
-    fig.tight_layout()
-    name = 'fig_children.png'
-    fig.savefig(docs / name, dpi=110)
-    plt.close(fig)
-    return name
+    return _save(plt, fig, docs, 'fig_children.png')
 
 
 def fig_maps(results, docs: Path) -> str:
@@ -391,11 +383,7 @@ def fig_maps(results, docs: Path) -> str:
     ax.set_xticklabels(maps, rotation=15)
     ax.set_ylabel(f'scans to coverage {COVERAGE_DONE}')
     ax.legend()
-    fig.tight_layout()
-    name = 'fig_maps.png'
-    fig.savefig(docs / name, dpi=110)
-    plt.close(fig)
-    return name
+    return _save(plt, fig, docs, 'fig_maps.png')
 
 
 # -- the report -------------------------------------------------------------------------------

@@ -318,8 +318,7 @@ class _Engine:
     def __init__(self, world, world_label: str, ns: dict, progress):
         from cps_planner.core.localizer import Localizer
         from cps_planner.core.mapper import Mapper, MapperParams
-        from cps_planner.core.measurement import TotalStationSpec
-        from cps_sim.laser import LaserScanner, LaserScannerSpec
+        from cps_sim.laser import LaserScanner
         from cps_sim.robots import Team
         from cps_sim.total_station import TotalStation
 
@@ -334,33 +333,10 @@ class _Engine:
         # simulated seconds per step: what world_node advances per tick (sim_rate / tick_hz);
         # without robot-robot collisions the truth does not depend on it
         self.drive_dt_s = w.sim_rate / w.tick_hz
-        start = (w.start_x, w.start_y)
-        if not all(math.isfinite(v) for v in start):
-            start = world.start_xy
-        self.team = Team.spawn(world.grid, start, n_children=len(self.children),
-                               start_yaw=w.start_yaw, parent_name=self.parent,
-                               spacing_m=w.child_spacing_m, radius_m=w.robot_radius_m,
-                               speed_mps=w.speed_mps, yaw_rate_radps=w.yaw_rate_radps,
-                               marker_height_m=w.marker_height_m, flying=w.flying_children,
-                               robot_collisions=w.robot_collisions,
-                               child_names=list(self.children))
-        t = ns['total_station_node']
-        arcsec = math.pi / (180 * 3600)
-        spec = TotalStationSpec(min_range_m=t.min_range_m, max_range_m=t.max_range_m,
-                                sigma_range_const_m=t.sigma_range_const_m,
-                                sigma_range_ppm=t.sigma_range_ppm,
-                                sigma_azimuth_rad=t.sigma_angle_arcsec * arcsec,
-                                sigma_elevation_rad=t.sigma_angle_arcsec * arcsec,
-                                centring_sigma_m=t.centring_sigma_m)
-        self.ts = TotalStation(world, spec, instrument_height_m=t.instrument_height_m,
-                               marker_height_m=t.marker_height_m, seed=t.seed)
-        la = ns['laser_scanner_node']
-        lspec = LaserScannerSpec(n_azimuth=la.n_azimuth, n_elevation=la.n_elevation,
-                                 elevation_min_rad=math.radians(la.elevation_min_deg),
-                                 elevation_max_rad=math.radians(la.elevation_max_deg),
-                                 max_range_m=la.max_range_m, range_sigma_m=la.range_sigma_m,
-                                 laser_height_m=la.laser_height_m)
-        self.laser = LaserScanner(world, lspec, seed=la.seed)
+        # the hardware as world_node, total_station_node and laser_scanner_node build it
+        self.team = Team.from_params(world.grid, w, world.start_xy)
+        self.ts = TotalStation.from_params(world, ns['total_station_node'])
+        self.laser = LaserScanner.from_params(world, ns['laser_scanner_node'])
         lo = ns['localizer_node']
         if lo.mode not in ('2d', '3d'):
             raise FastCampaignError('localizer_node.mode', lo.mode, "must be '2d' or '3d'")
@@ -383,7 +359,7 @@ class _Engine:
         # coverage as cps-campaign counts it: cells reachable with the shared robot_radius_m
         # (0.3 m unless set for every node), not the simulated footprint
         radius = float(getattr(ns['/**'], 'robot_radius_m', COVERAGE_RADIUS_M))
-        reach = world.free_reachable(start, robot_radius_m=radius)
+        reach = world.free_reachable(self.team.parent.pose[:2], robot_radius_m=radius)
         jj, ii = np.nonzero(reach)
         self.reach_xy = world.grid.cell_to_world(ii, jj)
         self.grid = self.mapper.grid(stamp_ns=0)

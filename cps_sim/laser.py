@@ -93,6 +93,18 @@ class LaserScanner:
     """Emulated 3D scanner over a truth mesh. `scene_or_world`: a RaycastingScene, a World,
     a TriangleMesh (see `cps_sim.total_station.as_raycasting_scene`). `nthreads` 0 = all."""
 
+    @classmethod
+    def from_params(cls, scene_or_world, p) -> 'LaserScanner':
+        """The scanner laser_scanner_node emulates from its parameters `p` (any namespace with
+        its names: n_azimuth, n_elevation, elevation_min_deg, elevation_max_deg, max_range_m,
+        range_sigma_m, laser_height_m, seed)."""
+        spec = LaserScannerSpec(n_azimuth=p.n_azimuth, n_elevation=p.n_elevation,
+                                elevation_min_rad=math.radians(p.elevation_min_deg),
+                                elevation_max_rad=math.radians(p.elevation_max_deg),
+                                max_range_m=p.max_range_m, range_sigma_m=p.range_sigma_m,
+                                laser_height_m=p.laser_height_m)
+        return cls(scene_or_world, spec, seed=p.seed)
+
     def __init__(self, scene_or_world, spec: LaserScannerSpec | None = None, seed=None,
                  nthreads: int = 0):
         import open3d as o3d

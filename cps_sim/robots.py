@@ -329,6 +329,22 @@ class Team:
         self._by_name = {r.name: r for r in self.robots}
 
     @classmethod
+    def from_params(cls, grid: GridMap, p, default_start_xy) -> 'Team':
+        """The team world_node spawns from its parameters `p` (any namespace with its names:
+        start_x/start_y (NaN: `default_start_xy`), start_yaw, parent_name, child_names,
+        child_spacing_m, robot_radius_m, speed_mps, yaw_rate_radps, marker_height_m,
+        flying_children, robot_collisions)."""
+        start = (p.start_x, p.start_y)
+        if not all(math.isfinite(v) for v in start):
+            start = default_start_xy
+        return cls.spawn(grid, start, n_children=len(p.child_names), start_yaw=p.start_yaw,
+                         parent_name=p.parent_name, spacing_m=p.child_spacing_m,
+                         radius_m=p.robot_radius_m, speed_mps=p.speed_mps,
+                         yaw_rate_radps=p.yaw_rate_radps, marker_height_m=p.marker_height_m,
+                         flying=p.flying_children, robot_collisions=p.robot_collisions,
+                         child_names=list(p.child_names))
+
+    @classmethod
     def spawn(cls, grid: GridMap, start_xy, n_children: int = 2, start_yaw: float = 0.0,
               parent_name: str = 'parent', child_prefix: str = 'child',
               spacing_m: float = 2.0, radius_m: float = 0.3, speed_mps: float = 1.0,

@@ -14,6 +14,7 @@ Units: m, rad. No rclpy.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+import math
 
 import numpy as np
 
@@ -86,6 +87,21 @@ class TotalStation:
         self.seed = seed
         self.scene_ = as_raycasting_scene(scene_or_world)
         self._rng = np.random.default_rng(seed)
+
+    @classmethod
+    def from_params(cls, scene_or_world, p) -> 'TotalStation':
+        """The instrument total_station_node emulates from its parameters `p` (any namespace
+        with its names: min_range_m, max_range_m, sigma_range_const_m, sigma_range_ppm,
+        sigma_angle_arcsec, centring_sigma_m, instrument_height_m, marker_height_m, seed)."""
+        arcsec = math.pi / (180 * 3600)
+        spec = TotalStationSpec(min_range_m=p.min_range_m, max_range_m=p.max_range_m,
+                                sigma_range_const_m=p.sigma_range_const_m,
+                                sigma_range_ppm=p.sigma_range_ppm,
+                                sigma_azimuth_rad=p.sigma_angle_arcsec * arcsec,
+                                sigma_elevation_rad=p.sigma_angle_arcsec * arcsec,
+                                centring_sigma_m=p.centring_sigma_m)
+        return cls(scene_or_world, spec, instrument_height_m=p.instrument_height_m,
+                   marker_height_m=p.marker_height_m, seed=p.seed)
 
     def instrument_xyz(self, parent_pose) -> np.ndarray:
         """Instrument centre in `map` for a parent pose (x, y, yaw)."""

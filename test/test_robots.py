@@ -187,3 +187,22 @@ def test_sim_clock_runs_at_rate():
     assert clock.wall_period_s(5.0) == pytest.approx(0.1)
     with pytest.raises(SimParamError, match='rate'):
         SimClock(rate=0.0)
+
+
+def test_team_from_world_node_parameters():
+    """The team world_node (and the fast engine) spawns from its parameter table: NaN start
+    means the world's own start."""
+    from types import SimpleNamespace
+
+    from cps_sim.nodes.world_node import PARAMS
+
+    grid = GridMap(data=np.zeros((100, 120), np.int8), resolution=0.1)
+    p = SimpleNamespace(**{q.name: q.default for q in PARAMS})
+    p.parent_name, p.child_names = 'boss', ['a', 'b', 'c']
+    p.start_x = p.start_y = float('nan')
+    team = Team.from_params(grid, p, (6.0, 5.0))
+    assert team.names == ['boss', 'a', 'b', 'c']
+    assert team.parent.pose[:2] == pytest.approx((6.0, 5.0))
+    assert team.parent.radius_m == pytest.approx(p.robot_radius_m)
+    p.start_x, p.start_y = 3.0, 4.0
+    assert Team.from_params(grid, p, (6.0, 5.0)).parent.pose[:2] == pytest.approx((3.0, 4.0))

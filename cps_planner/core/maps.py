@@ -69,6 +69,21 @@ def unique_ints(a) -> np.ndarray:
     return k[keep]
 
 
+def world_to_uv(grid, xy) -> np.ndarray:
+    """World (N, 2) metres -> continuous cell coordinates (u, v) (N, 2) of `grid`."""
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    u, v = grid.world_to_cell_float(xy[:, 0], xy[:, 1])
+    return np.stack([u, v], axis=1)
+
+
+def uv_to_world(grid, uv) -> np.ndarray:
+    """Continuous cell coordinates (u, v) (N, 2) of `grid` -> world (N, 2) metres (cell
+    (i, j)'s centre is (i + 0.5, j + 0.5))."""
+    uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+    x, y = grid.cell_to_world(uv[:, 0] - 0.5, uv[:, 1] - 0.5)
+    return np.stack([np.asarray(x, float), np.asarray(y, float)], axis=1)
+
+
 def nonzero2(mask: np.ndarray):
     """(rows, cols) of the True cells of a 2-D mask in raster order: `np.nonzero` through
     the flat indices, several times faster for sparse masks (and a floor division and a

@@ -37,7 +37,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.spatial import Delaunay, QhullError
 
-from cps_planner.core.maps import MapAnalysis, nonzero2, unique_ints
+from cps_planner.core.maps import MapAnalysis, nonzero2, unique_ints, uv_to_world, world_to_uv
 from cps_planner.core.raycast2d import GridRayCaster
 from cps_planner.core.visibility import (
     cached_for, capped_clearance, check_xy, components, known_window, ms_since,
@@ -197,14 +197,10 @@ class SafePathPlanner:
 
     # -- coordinates and checks ---------------------------------------------------------------
     def _uv(self, xy) -> np.ndarray:
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        u, v = self.grid.world_to_cell_float(xy[:, 0], xy[:, 1])
-        return np.stack([u, v], axis=1)
+        return world_to_uv(self.grid, xy)
 
     def _xy(self, uv) -> np.ndarray:
-        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        x, y = self.grid.cell_to_world(uv[:, 0] - 0.5, uv[:, 1] - 0.5)
-        return np.stack([np.asarray(x, float), np.asarray(y, float)], axis=1)
+        return uv_to_world(self.grid, uv)
 
     def _samples(self, a_uv, b_uv):
         """One point inside every cell that the segments a -> b (M, 2) pass through: a hair

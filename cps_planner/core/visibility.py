@@ -34,7 +34,8 @@ import weakref
 import numpy as np
 from scipy import ndimage
 
-from cps_planner.core.maps import dilate_box, MapAnalysis, nonzero2, unique_ints
+from cps_planner.core.maps import (dilate_box, MapAnalysis, nonzero2, unique_ints, uv_to_world,
+                                   world_to_uv)
 # the planning cores share one error type (defined with the parent planner), re-exported here
 from cps_planner.core.parent import PlanningError
 from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, TWO_PI
@@ -371,15 +372,11 @@ class SightMap:
     # -- coordinates --------------------------------------------------------------------------
     def xy_to_uv(self, xy) -> np.ndarray:
         """World (N, 2) metres -> full-grid continuous cell coordinates (N, 2)."""
-        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        u, v = self.grid.world_to_cell_float(xy[:, 0], xy[:, 1])
-        return np.stack([u, v], axis=1)
+        return world_to_uv(self.grid, xy)
 
     def uv_to_xy(self, uv) -> np.ndarray:
         """Full-grid continuous cell coordinates (N, 2) -> world (N, 2) metres."""
-        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        x, y = self.grid.cell_to_world(uv[:, 0] - 0.5, uv[:, 1] - 0.5)
-        return np.stack([np.asarray(x, float), np.asarray(y, float)], axis=1)
+        return uv_to_world(self.grid, uv)
 
     @property
     def caster(self) -> GridRayCaster:
@@ -534,9 +531,7 @@ def pair_window(analysis: MapAnalysis, xy, params: VisibilityParams):
     """The window that sight between the points `xy` (N, 2) and everything within
     max_range_m of them needs."""
     g = analysis.grid
-    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-    u, v = g.world_to_cell_float(xy[:, 0], xy[:, 1])
-    return window_around(np.stack([u, v], axis=1), params.max_range_m / g.resolution + 2,
+    return window_around(world_to_uv(g, xy), params.max_range_m / g.resolution + 2,
                          sight_bound(analysis, params.unknown_blocks_sight))
 
 

@@ -6,7 +6,6 @@ Open3D ray casting against the world mesh and publishes it on `/{parent}/laser/p
 """
 from __future__ import annotations
 
-import math
 import time
 
 from rclpy.node import Node
@@ -17,7 +16,7 @@ from cps_msgs_py import qos
 from cps_msgs_py.cloud import create_cloud
 from cps_msgs_py.node_utils import declare, Param, run
 from cps_msgs_py.topics import LASER_FRAME_SUFFIX, MAP_FRAME, robot_frame, SERVICES, topic
-from cps_sim.laser import LaserScanner, LaserScannerSpec
+from cps_sim.laser import LaserScanner
 from cps_sim.nodes.truth import TruthCache
 from cps_sim.world import load_world
 
@@ -43,13 +42,8 @@ class LaserScannerNode(Node):
         p = self.p = declare(self, PARAMS)
         if not p.world_file:
             raise SystemExit('laser_scanner_node: parameter world_file is empty')
-        spec = LaserScannerSpec(n_azimuth=p.n_azimuth, n_elevation=p.n_elevation,
-                                elevation_min_rad=math.radians(p.elevation_min_deg),
-                                elevation_max_rad=math.radians(p.elevation_max_deg),
-                                max_range_m=p.max_range_m, range_sigma_m=p.range_sigma_m,
-                                laser_height_m=p.laser_height_m)
         self.world = load_world(p.world_file)
-        self.scanner = LaserScanner(self.world, spec, seed=p.seed)
+        self.scanner = LaserScanner.from_params(self.world, p)
         self.frame = robot_frame(p.parent_name, p.laser_frame_suffix)
         self.truth = TruthCache(self, [p.parent_name], p.map_frame)
         self.pub = self.create_publisher(

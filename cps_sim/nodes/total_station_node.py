@@ -18,7 +18,6 @@ from cps_msgs_py.measurements import measurements_to_msg
 from cps_msgs_py.node_utils import declare, Param, run
 from cps_msgs_py.topics import (MAP_FRAME, robot_frame, SERVICES, topic,
                                 TOTAL_STATION_FRAME_SUFFIX)
-from cps_planner.core.measurement import TotalStationSpec
 from cps_sim.nodes.truth import TruthCache
 from cps_sim.total_station import TotalStation
 from cps_sim.world import load_world
@@ -50,16 +49,8 @@ class TotalStationNode(Node):
         p = self.p = declare(self, PARAMS)
         if not p.world_file:
             raise SystemExit('total_station_node: parameter world_file is empty')
-        arcsec = 3.141592653589793 / (180 * 3600)
-        spec = TotalStationSpec(min_range_m=p.min_range_m, max_range_m=p.max_range_m,
-                                sigma_range_const_m=p.sigma_range_const_m,
-                                sigma_range_ppm=p.sigma_range_ppm,
-                                sigma_azimuth_rad=p.sigma_angle_arcsec * arcsec,
-                                sigma_elevation_rad=p.sigma_angle_arcsec * arcsec,
-                                centring_sigma_m=p.centring_sigma_m)
         world = load_world(p.world_file)
-        self.instrument = TotalStation(world, spec, instrument_height_m=p.instrument_height_m,
-                                       marker_height_m=p.marker_height_m, seed=p.seed)
+        self.instrument = TotalStation.from_params(world, p)
         self.frame = robot_frame(p.parent_name, p.total_station_frame_suffix)
         self.names = [p.parent_name, *p.child_names]
         self.truth = TruthCache(self, self.names, p.map_frame)

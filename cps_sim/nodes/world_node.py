@@ -55,16 +55,7 @@ class WorldNode(Node):
         if not p.world_file:
             raise SystemExit('world_node: parameter world_file is empty')
         self.world = load_world(p.world_file)
-        start = (p.start_x, p.start_y)
-        if not all(math.isfinite(v) for v in start):
-            start = self.world.start_xy
-        self.team = Team.spawn(self.world.grid, start, n_children=len(p.child_names),
-                               start_yaw=p.start_yaw, parent_name=p.parent_name,
-                               spacing_m=p.child_spacing_m, radius_m=p.robot_radius_m,
-                               speed_mps=p.speed_mps, yaw_rate_radps=p.yaw_rate_radps,
-                               marker_height_m=p.marker_height_m, flying=p.flying_children,
-                               robot_collisions=p.robot_collisions,
-                               child_names=list(p.child_names))
+        self.team = Team.from_params(self.world.grid, p, self.world.start_xy)
         self.clock = SimClock(rate=p.sim_rate)
         self.clock_pub = self.create_publisher(Clock, '/clock', qos.CLOCK)
         self.status_pubs, self.truth_pubs = {}, {}
@@ -83,7 +74,8 @@ class WorldNode(Node):
         self.publish_all()
         self.get_logger().info(
             f'world {self.world.name!r} ({self.world.grid.width}x{self.world.grid.height} cells)'
-            f' team {self.team.names} parent at ({start[0]:.2f}, {start[1]:.2f}), '
+            f' team {self.team.names} parent at ({self.team.parent.x:.2f}, '
+            f'{self.team.parent.y:.2f}), '
             f'sim rate {p.sim_rate}x')
 
     # -- commands ---------------------------------------------------------------------------
