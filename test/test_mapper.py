@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import open3d as o3d
@@ -482,3 +483,78 @@ def test_centroids_close_to_exact(room_scan):
     err = np.linalg.norm(mp - exact[order][pos], axis=1)
     assert np.median(err) < 1e-3 and np.percentile(err, 99) < 0.01
     assert np.all(np.abs(mp - centres) <= p.voxel_size_m / 2 + 1e-5)   # inside its voxel
+
+
+# -- traversed space ----------------------------------------------------------------------------
+# a path across the room that passes 0.2 m below the pillar (y 4.53) and an obstacle that a
+# later scan puts on it (as a scan placed a little off would put a wall into a door)
+TRAV_PATH = np.array([[3.0, 4.33], [9.0, 4.33]])
+TRAV_BOX = (5.0, 3.6, 0.0, 0.6, 1.0, WALL_H)           # x 5.0-5.6, y 3.6-4.6
+
+
+def _cells(p, box):
+    cx = p.origin_x + (np.arange(p.width) + 0.5) * p.resolution
+    cy = p.origin_y + (np.arange(p.height) + 0.5) * p.resolution
+    X, Y = np.meshgrid(cx, cy)
+    return (X > box[0]) & (X < box[0] + box[2]) & (Y > box[1]) & (Y < box[1] + box[3])
+
+
+def _dist_to_path(p, path):
+    cx = p.origin_x + (np.arange(p.width) + 0.5) * p.resolution
+    cy = p.origin_y + (np.arange(p.height) + 0.5) * p.resolution
+    X, Y = np.meshgrid(cx, cy)
+    (x0, y0), (x1, y1) = path
+    t = np.clip(((X - x0) * (x1 - x0) + (Y - y0) * (y1 - y0)) / ((x1 - x0) ** 2 + (y1 - y0) ** 2),
+                0, 1)
+    return np.hypot(X - (x0 + t * (x1 - x0)), Y - (y0 + t * (y1 - y0)))
+
+
+@pytest.mark.parametrize('radius', [0.0, 0.4])
+def test_traversed_cells_stay_free_mapped_walls_stay(room, radius, tmp_path):
+    blocked_scene = _scene([TRAV_BOX])
+    pose1, pose2 = (4.0, 6.0, LASER_H, 0.7), (8.0, 6.5, LASER_H, -1.2)
+    s1 = scan(room, pose1[0], pose1[1], pose1[3], n_az=1800, n_el=32)
+    s2 = scan(blocked_scene, pose2[0], pose2[1], pose2[3], n_az=1800, n_el=32)
+    p = params(traversed_radius_m=radius, out_dir=str(tmp_path / 'run'))
+    m = Mapper(p)
+    m.add_scan(s1, pose1, 1)
+    before = m.grid().data.copy()
+    n = m.add_traversed(TRAV_PATH, robot='parent', goal_id='5')
+    assert m.add_traversed(TRAV_PATH, robot='parent', goal_id='5') == 0   # kept once
+    m.add_scan(s2, pose2, 2)
+    g = m.grid().data
+    d = _dist_to_path(p, TRAV_PATH)
+    box = _cells(p, TRAV_BOX[:2] + TRAV_BOX[3:5])
+    pillar = _cells(p, PILLAR)
+    assert (before[pillar] == 100).any() and (g[box] == 100).any()
+    if radius == 0:
+        assert n == 0 and m.traversals == []
+        assert (g[box & (d < 0.4)] == 100).any()        # the late obstacle closes the way
+        return
+    near = d <= radius - 1e-9
+    assert n == int((near & (before != 100)).sum()) and m.traversals == [('parent', '5')]
+    # on the path: free, the late obstacle included; beyond the radius the obstacle stays
+    assert (g[near & (before != 100)] == 0).all()
+    assert (g[box & (d > radius + 1e-9)] == 100).any()
+    # the pillar, mapped before the robot drove by, stays occupied even within the radius
+    held = pillar & near & (before == 100)
+    assert held.any() and (g[held] == 100).all()
+    # the path is on disk and a restarted mapper replays it between the two scans
+    doc = json.loads((tmp_path / 'run' / 'traversed' / 'path_000000.json').read_text())
+    assert doc['after_scans'] == 1 and doc['goal_id'] == '5'
+    m2 = Mapper.load(tmp_path / 'run')
+    assert np.array_equal(m2.grid().data, g) and m2.traversals == m.traversals
+    assert m2.add_traversed(TRAV_PATH, robot='parent', goal_id='5') == 0
+
+
+@pytest.mark.parametrize('path, field', [
+    ([[1.0, 2.0], [np.nan, 3.0]], 'path_xy[1]'),
+    ([1.0, 2.0], 'path_xy'),
+    (np.zeros((0, 2)), 'path_xy'),
+    ('abc', 'path_xy'),
+])
+def test_bad_traversed_path_names_field(path, field):
+    m = Mapper(params(traversed_radius_m=0.4))
+    with pytest.raises(MapperError, match=re.escape(f"'{field}'")):
+        m.add_traversed(path, 'child1', '1')
+    assert m.traversals == [] and not (m.grid().data == 0).any()

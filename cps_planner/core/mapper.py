@@ -36,13 +36,23 @@ hits) unless the same scan hit it; the band test assumes the laser below `z_max_
 without it occupied stays occupied); else free when `free_scans >= 1`; else unknown.
 Occupied wins within a scan.
 
+Traversed space (`add_traversed`, when `traversed_radius_m` > 0): a path a robot drove to its
+end (map frame, as commanded) marks the cells within `traversed_radius_m` of it that were not
+occupied at that moment; those cells are free in every later grid, whatever later scans put
+there. A robot passed through them, so in a static world a later hit there is a scan placed a
+little off (its pose error), and without the mark such hits close the doors behind the team.
+Walls already mapped when the robot drove stay occupied. Each path is kept once per
+(robot, goal_id).
+
 Persistence (when `out_dir` is set): each accepted scan is written before it is integrated,
 as `out_dir/scans/scan_NNNNNN.pcd` (binary PCD via open3d.t.io: float32 x, y, z in the laser
 frame, intensity when given; NaN rows left out; no file for an empty scan) and a JSON sidecar
 `scan_NNNNNN.json` with its id, pose, stamp and counts, both written to a temporary name and
 renamed, the sidecar last (with `fsync`, both and the directory are fsynced);
-`out_dir/mapper.json` holds the parameters. `Mapper.load(out_dir)` replays every scan that has
-a sidecar, in sequence order, and reproduces the same grid and voxel model.
+`out_dir/mapper.json` holds the parameters. A traversed path is written (before it is applied)
+as `out_dir/traversed/path_NNNNNN.json` with the number of scans merged before it.
+`Mapper.load(out_dir)` replays every scan that has a sidecar and every traversed path, in
+their order, and reproduces the same grid and voxel model.
 
 Units: m, rad, ns; stage times in ms. No rclpy. Not thread-safe.
 """
@@ -66,6 +76,8 @@ _EMPTY = np.int64(-1)
 _SCAN_FORMAT = 'cps_mapper_scan/1'
 _PARAMS_FILE = 'mapper.json'
 _SCANS_DIR = 'scans'
+_TRAVERSED_DIR = 'traversed'
+_TRAVERSED_FORMAT = 'cps_mapper_traversed/1'
 
 
 class MapperError(FieldError):
@@ -97,6 +109,7 @@ class MapperParams:
     free_max_range_m: float = 30.0   # cells farther than this from the scanner are not freed
     out_dir: str | None = None       # raw scans go to out_dir/scans when set
     fsync: bool = False              # fsync each scan file and sidecar before add_scan returns
+    traversed_radius_m: float = 0.0  # cells this close to a driven path stay free (0: off)
 
     def __post_init__(self):
         for name in ('origin_x', 'origin_y', 'voxel_z_min_m', 'voxel_z_max_m', 'z_min_m',
@@ -105,6 +118,8 @@ class MapperParams:
         for name in ('resolution', 'voxel_size_m', 'free_max_range_m'):
             if _finite(name, getattr(self, name)) <= 0:
                 raise MapperError(name, getattr(self, name), 'must be > 0')
+        if _finite('traversed_radius_m', self.traversed_radius_m) < 0:
+            raise MapperError('traversed_radius_m', self.traversed_radius_m, 'must be >= 0')
         for name, lo in (('width', 1), ('height', 1), ('min_hits', 1), ('n_azimuth_bins', 8)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -410,6 +425,8 @@ class Mapper:
         self._hit_points = np.zeros(shape, np.int32)
         self._hit_scans = np.zeros(shape, np.int32)
         self._free_scans = np.zeros(shape, np.int32)
+        self._traversed = np.zeros(shape, bool)
+        self._traversals: list[tuple[str, str]] = []       # (robot, goal_id) in order
         # cell-centre offsets from the grid origin (m), float64 for exact differences
         self._cx = p.origin_x + (np.arange(p.width) + 0.5) * p.resolution
         self._cy = p.origin_y + (np.arange(p.height) + 0.5) * p.resolution
@@ -419,9 +436,11 @@ class Mapper:
         self._last_stamp = 0
         self._n_points = self._n_nan = self._n_out = 0
         self._scan_dir = None
+        self._trav_dir = None
         if p.out_dir is not None:
             root = Path(p.out_dir)
             self._scan_dir = root / _SCANS_DIR
+            self._trav_dir = root / _TRAVERSED_DIR
             if not _resume and self._scan_dir.is_dir() and any(
                     self._scan_dir.glob('scan_*.json')):
                 raise MapperError('out_dir', str(root),
@@ -442,7 +461,8 @@ class Mapper:
 
     def stats(self) -> MapperStats:
         vb = self._table.nbytes + self._count.nbytes + sum(a.nbytes for a in self._sum)
-        gb = self._hit_points.nbytes + self._hit_scans.nbytes + self._free_scans.nbytes
+        gb = self._hit_points.nbytes + self._hit_scans.nbytes + self._free_scans.nbytes \
+            + self._traversed.nbytes
         return MapperStats(n_scans=len(self._records), n_points=self._n_points,
                            n_nan_dropped=self._n_nan, n_outside_dropped=self._n_out,
                            n_voxels=self._table.n, voxel_bytes=int(vb), grid_bytes=int(gb))
@@ -468,16 +488,39 @@ class Mapper:
         return self._integrate(sid, pose, stamp, x, y, z, n_nan, path,
                                (t1 - t0) * 1e3, write_ms, t0)
 
+    def add_traversed(self, path_xy, robot: str = '', goal_id: str = '') -> int:
+        """A robot drove `path_xy` ((N, 2+) map x, y in m, as commanded) to its end: the
+        cells within `traversed_radius_m` of it that are not occupied now stay free from now
+        on. Returns the number of cells newly marked; 0 when the radius is 0 or the path
+        (robot, goal_id) was applied before. Bad input raises MapperError. The path is on
+        disk (out_dir set) before it is applied."""
+        xy = self._as_path(path_xy)
+        key = (str(robot), str(goal_id))
+        if self.params.traversed_radius_m <= 0 or (goal_id and key in self._traversals):
+            return 0
+        if self._trav_dir is not None:
+            self._trav_dir.mkdir(parents=True, exist_ok=True)
+            doc = {'format': _TRAVERSED_FORMAT, 'seq': len(self._traversals),
+                   'after_scans': len(self._records), 'robot': key[0], 'goal_id': key[1],
+                   'radius_m': self.params.traversed_radius_m, 'xy': xy.tolist()}
+            _atomic_write_text(self._trav_dir / f'path_{len(self._traversals):06d}.json',
+                               json.dumps(doc), self.params.fsync)
+        return self._apply_traversed(xy, key)
+
+    @property
+    def traversals(self) -> list[tuple[str, str]]:
+        """(robot, goal_id) of every traversed path applied, in order."""
+        return list(self._traversals)
+
     def grid(self, stamp_ns: int | None = None) -> GridMap:
         """The occupancy grid (int8: -1 unknown, 0 free, 100 occupied); stamp = last scan's
         unless given. Rule in the module docstring."""
         p = self.params
-        occ = self._hit_points >= p.min_hits
-        if p.clear_occupied:
-            occ &= self._hit_scans >= self._free_scans
+        occ = self._occupied()
         data = np.full(occ.shape, UNKNOWN, dtype=np.int8)
         data[self._free_scans > 0] = FREE
         data[occ] = OCCUPIED
+        data[self._traversed] = FREE
         return GridMap(data=data, resolution=p.resolution, origin_x=p.origin_x,
                        origin_y=p.origin_y, origin_yaw=0.0, frame_id=p.frame_id,
                        stamp_ns=self._last_stamp if stamp_ns is None else _as_stamp(stamp_ns))
@@ -568,7 +611,26 @@ class Mapper:
                 raise MapperError('scan sidecar', str(f), 'unknown format')
             side.append((int(meta['seq']), f, meta))
         side.sort(key=lambda t: t[0])
+        trav = []
+        if m._trav_dir is not None and m._trav_dir.is_dir():
+            for f in m._trav_dir.glob('path_*.json'):
+                try:
+                    doc = json.loads(f.read_text())
+                except (OSError, ValueError) as exc:
+                    raise MapperError('traversed path', str(f), f'unreadable: {exc}') from None
+                if doc.get('format') != _TRAVERSED_FORMAT:
+                    raise MapperError('traversed path', str(f), 'unknown format')
+                trav.append((int(doc['seq']), int(doc['after_scans']), doc))
+            trav.sort(key=lambda t: t[0])
+
+        def replay_traversed(n_scans):
+            while trav and trav[0][1] <= n_scans:
+                doc = trav.pop(0)[2]
+                m._apply_traversed(m._as_path(doc['xy']),
+                                   (str(doc['robot']), str(doc['goal_id'])))
+
         for seq, f, meta in side:
+            replay_traversed(len(m._records))
             n = int(meta['n_points'])
             pcd_path = None
             if n == 0:
@@ -590,9 +652,75 @@ class Mapper:
             m._integrate(sid, pose, stamp, x, y, z, int(meta.get('n_nan_dropped', 0)),
                          None if pcd_path is None else str(pcd_path), 0.0, 0.0,
                          time.perf_counter())
+        replay_traversed(math.inf)          # paths after the last scan on disk
         return m
 
     # -- internals -------------------------------------------------------------------------
+    def _occupied(self) -> np.ndarray:
+        """(h, w) bool: occupied by the counters (traversed cells not excluded)."""
+        p = self.params
+        occ = self._hit_points >= p.min_hits
+        if p.clear_occupied:
+            occ &= self._hit_scans >= self._free_scans
+        return occ
+
+    @staticmethod
+    def _as_path(path_xy) -> np.ndarray:
+        try:
+            xy = np.asarray(path_xy, dtype=float)
+        except (TypeError, ValueError):
+            raise MapperError('path_xy', type(path_xy).__name__,
+                              'must be an (N, 2) array of map x, y') from None
+        if xy.ndim != 2 or xy.shape[0] < 1 or xy.shape[1] < 2:
+            raise MapperError('path_xy', f'shape {xy.shape}', 'must be an (N >= 1, 2+) array')
+        xy = np.ascontiguousarray(xy[:, :2])
+        bad = ~np.isfinite(xy).all(axis=1)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise MapperError(f'path_xy[{k}]', xy[k].tolist(), 'must be finite')
+        return xy
+
+    def _apply_traversed(self, xy: np.ndarray, key) -> int:
+        """Mark the cells within the radius of the polyline `xy` (densified to a quarter
+        cell; cell centres within the radius of those points) that are not occupied now."""
+        from scipy.ndimage import distance_transform_edt
+        from scipy.spatial import cKDTree
+
+        p = self.params
+        res = p.resolution
+        self._traversals.append(key)
+        seg = np.diff(xy, axis=0)
+        n_seg = np.maximum(np.ceil(np.hypot(*seg.T) / (0.25 * res)).astype(int), 1) \
+            if len(xy) > 1 else np.zeros(0, int)
+        if n_seg.size:
+            start = np.repeat(np.arange(seg.shape[0]), n_seg)
+            frac = (np.arange(start.size) - np.repeat(np.cumsum(n_seg) - n_seg, n_seg)) \
+                / np.repeat(n_seg, n_seg)
+            pts = np.vstack([xy[start] + frac[:, None] * seg[start], xy[-1:]])
+        else:
+            pts = xy
+        u = np.floor((pts[:, 0] - p.origin_x) / res).astype(np.int64)
+        v = np.floor((pts[:, 1] - p.origin_y) / res).astype(np.int64)
+        pad = int(math.ceil(p.traversed_radius_m / res)) + 1
+        i0, j0 = max(int(u.min()) - pad, 0), max(int(v.min()) - pad, 0)
+        i1, j1 = min(int(u.max()) + pad + 1, p.width), min(int(v.max()) + pad + 1, p.height)
+        if i0 >= i1 or j0 >= j1:
+            return 0
+        inside = (u >= i0) & (u < i1) & (v >= j0) & (v < j1)
+        seed = np.ones((j1 - j0, i1 - i0), bool)
+        seed[v[inside] - j0, u[inside] - i0] = False
+        # cells whose centre may be within the radius (EDT to the points' cells), then the
+        # exact distance from those centres to the points (KD-tree)
+        near = distance_transform_edt(seed) * res <= p.traversed_radius_m + res
+        jj, ii = np.nonzero(near)
+        cxy = np.column_stack([self._cx[ii + i0], self._cy[jj + j0]])
+        d, _ = cKDTree(pts).query(cxy, distance_upper_bound=p.traversed_radius_m)
+        near[jj[~np.isfinite(d)], ii[~np.isfinite(d)]] = False
+        crop = (slice(j0, j1), slice(i0, i1))
+        new = near & ~self._occupied()[crop] & ~self._traversed[crop]
+        self._traversed[crop] |= new
+        return int(new.sum())
+
     def _write_scan(self, seq, sid, pose, stamp, x, y, z, inten, n_nan) -> str | None:
         """Scan file (binary PCD; none for an empty scan) then its JSON sidecar, each written
         to a temporary name and renamed. Returns the PCD path."""
