@@ -1,27 +1,28 @@
 """mapper_node as a real process: scans from the emulated scanner at a published estimate become
-the map; bad clouds and poses are rejected by name; a SIGKILLed mapper resumes from disk."""
+the map; a path a robot drove to its end is kept as traversed space; bad clouds, poses and
+paths are rejected by name; a SIGKILLed mapper resumes from disk (scans and traversed paths)."""
 import math
 import signal
 
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
-from geometry_msgs.msg import PoseWithCovarianceStamped
-from nav_msgs.msg import OccupancyGrid
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from nav_msgs.msg import OccupancyGrid, Path
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
 from cps_msgs_py import qos
 from cps_msgs_py.cloud import create_cloud
 from cps_msgs_py.grid import from_msg
-from cps_msgs_py.pose import pose_to_msg
+from cps_msgs_py.pose import path_to_msg, pose_to_msg
 from ros_util import Client, Nodes, ROOT, ros_domain, wait_for
 
 WORLD = str(ROOT / 'worlds' / 'default_campus.yaml')
 
 
-def _scans(msg):
-    return int({kv.key: kv.value for kv in msg.values}['scans'])
+def _scans(msg, key='scans'):
+    return int({kv.key: kv.value for kv in msg.values}[key])
 
 
 @pytest.fixture(scope='module')
@@ -63,6 +64,44 @@ def test_scan_becomes_map_at_the_estimate(mapper):
     assert st.values
 
 
+def test_driven_path_kept_as_traversed_space(mapper):
+    """world_node drives child1 along a commanded path; on its 'arrived' the mapper marks
+    the cells within 0.4 m of the path (on disk first), shown in the next scan's map."""
+    nodes, c, m, pose_pub, tmp = mapper
+    c.subscribe('/child1/driver_status', DiagnosticStatus, qos.STATUS)
+    c.subscribe('/sim/child1/true_pose', PoseStamped, qos.POSE)
+    c.wait_message('/child1/driver_status', 20)
+    at = c.wait_message('/sim/child1/true_pose', 20).pose.position
+    x0, y0 = at.x, at.y
+    pub = c.publisher('/child1/cmd_path', Path, qos.COMMAND)
+    c.wait_subscribers(pub, 2)                    # world_node and mapper_node
+    xy = np.array([[x0, y0], [x0, y0 - 1.5], [x0 + 1.5, y0 - 1.5]])
+    pub.publish(path_to_msg(xy, 'map', stamp=7_000_000_000))
+    wait_for(lambda: 'child1 arrived (goal 7000000000)' in m.log_text(), 30, 'arrival kept')
+    line = [ln for ln in m.log_text().splitlines() if 'child1 arrived' in ln][-1]
+    cells = int(line.split(' cells within')[0].rsplit(' ', 1)[-1])
+    # 3 m of path 0.8 m wide plus the end caps, in 0.1 m cells
+    assert 250 <= cells <= 330
+    assert len(list((tmp / 'run' / 'traversed').glob('path_*.json'))) == 1
+    # the driver keeps republishing 'arrived': the path is kept once
+    n = len(c.messages('/child1/driver_status'))
+    c.wait_message('/child1/driver_status', 10, count=n + 2)
+    assert m.log_text().count('child1 arrived') == 1
+    # a path with a NaN pose is refused by name (world_node refuses it too)
+    bad = path_to_msg(xy, 'map', stamp=8_000_000_000)
+    bad.poses[1].pose.position.y = math.nan
+    pub.publish(bad)
+    wait_for(lambda: 'not kept as traversed space' in m.log_text(), 15, 'bad path logged')
+    assert 'poses[1].pose.position.y' in m.log_text()
+    n_maps = len(c.messages('/map'))
+    assert c.call_until(Trigger, '/parent/laser/trigger').success
+    st = c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == 2)
+    assert _scans(st, 'traversed_paths') == 1
+    g = from_msg(c.wait_message('/map', 10, count=n_maps + 1))
+    assert (g.value_at(np.full(10, x0), y0 - np.linspace(0.1, 1.4, 10)) == 0).all()
+    assert m.alive()
+
+
 def test_bad_clouds_and_poses_rejected(mapper):
     nodes, c, m, pose_pub, tmp = mapper
     pub = c.publisher('/parent/laser/points', PointCloud2, qos.SCAN)
@@ -78,21 +117,23 @@ def test_bad_clouds_and_poses_rejected(mapper):
     pose_pub.publish(bad)
     wait_for(lambda: 'parent pose rejected' in m.log_text(), 15, 'NaN pose logged')
     assert m.alive()
-    assert _scans(c.messages('/mapper/status')[-1]) == 1
+    assert _scans(c.messages('/mapper/status')[-1]) == 2
 
 
 def test_killed_mapper_resumes_every_scan(mapper):
     nodes, c, m, pose_pub, tmp = mapper
     assert c.call_until(Trigger, '/parent/laser/trigger').success
-    c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == 2)
+    c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == 3)
     n = len(c.messages('/mapper/status'))
     m.signal(signal.SIGKILL)
     wait_for(lambda: not m.alive(), 10, 'mapper killed')
     m.stop()
     m.start()
-    wait_for(lambda: 'resumed with 2 scans' in m.log_text(), 60, 'resume from disk')
+    wait_for(lambda: 'resumed with 3 scans' in m.log_text(), 60, 'resume from disk')
     c.wait_message('/mapper/status', 30, count=n + 1)
-    assert _scans(c.messages('/mapper/status')[-1]) == 2     # replayed scans kept once
+    last = c.messages('/mapper/status')[-1]
+    assert _scans(last) == 3                                  # replayed scans kept once
+    assert _scans(last, 'traversed_paths') == 1               # and the traversed path
     assert c.call(Trigger, '/mapper/save').success
     assert (tmp / 'run' / 'model.ply').stat().st_size > 1000
     assert (tmp / 'run' / 'map.yaml').exists()

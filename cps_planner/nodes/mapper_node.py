@@ -7,6 +7,14 @@ Publishes `/map` (MAP QoS, stamped with the scan's stamp), `/mapper/model` (down
 centres) and `/mapper/status` (scans, map_stamp_ns, voxels). `/mapper/save` writes
 `model.ply` and `map.yaml`/`map.pgm` to `out_dir`. A restarted mapper reloads every scan from
 disk; a scan replayed by the transient-local topic is recognised by its stamp and kept once.
+
+Traversed space: the mapper follows every robot's `/{robot}/cmd_path` and
+`/{robot}/driver_status`; when a driver reports `arrived` for a goal, the cells within
+`traversed_radius_m` of that goal's path that are not occupied then stay free in every later
+map (`Mapper.add_traversed`: a static world, so later hits there are scans placed a little off,
+which would otherwise close the doors the team came through). The path is written to
+`out_dir/traversed/` first and replayed on restart; it shows in the map published with the
+next scan.
 """
 from __future__ import annotations
 
@@ -15,7 +23,7 @@ import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseWithCovarianceStamped
-from nav_msgs.msg import OccupancyGrid
+from nav_msgs.msg import OccupancyGrid, Path as PathMsg
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
@@ -25,7 +33,7 @@ from cps_msgs_py import qos
 from cps_msgs_py.cloud import CloudError, create_cloud, xyz
 from cps_msgs_py.grid import to_msg
 from cps_msgs_py.node_utils import declare, Param, run
-from cps_msgs_py.pose import pose_from_msg, PoseError, stamp_to_ns
+from cps_msgs_py.pose import path_from_msg, pose_from_msg, PoseError, stamp_to_ns
 from cps_msgs_py.topics import LASER_FRAME_SUFFIX, MAP_FRAME, robot_frame, SERVICES, topic
 from cps_planner.core.mapper import Mapper, MapperError, MapperParams
 from cps_sim.map_io import write_map_server
@@ -33,6 +41,7 @@ from cps_sim.map_io import write_map_server
 PARAMS = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
     Param('parent_name', 'parent', 'name of the parent robot'),
+    Param('child_names', ['child1', 'child2'], 'names of the child robots'),
     Param('laser_frame_suffix', LASER_FRAME_SUFFIX, 'scans must come in <parent>/<suffix>'),
     Param('laser_height_m', 1.0, 'scanner origin above the parent base, m', (0.0, 10.0)),
     Param('origin_x', 0.0, 'grid corner x, m'),
@@ -49,6 +58,8 @@ PARAMS = [
     Param('n_azimuth_bins', 1800, 'free-range profile bins per scan', (8, 100000)),
     Param('free_max_range_m', 30.0, 'cells farther from the scanner are not freed, m',
           (0.1, 1000.0)),
+    Param('traversed_radius_m', 0.4, 'cells this close to a path a robot drove to its end '
+          'stay free, unless occupied when it drove (0: off), m', (0.0, 10.0)),
     Param('out_dir', '', 'folder for scans/, model.ply and map.yaml (empty: memory only)'),
     Param('model_max_points', 200000, 'points in the /mapper/model preview', (0, 10000000)),
 ]
@@ -63,7 +74,8 @@ class MapperNode(Node):
                           voxel_size_m=p.voxel_size_m, z_min_m=p.z_min_m, z_max_m=p.z_max_m,
                           min_hits=p.min_hits, clear_occupied=p.clear_occupied,
                           n_azimuth_bins=p.n_azimuth_bins,
-                          free_max_range_m=p.free_max_range_m, out_dir=p.out_dir or None)
+                          free_max_range_m=p.free_max_range_m,
+                          traversed_radius_m=p.traversed_radius_m, out_dir=p.out_dir or None)
         self.out = Path(p.out_dir) if p.out_dir else None
         resumed = self.out is not None and any((self.out / 'scans').glob('scan_*.json'))
         self.core = Mapper.load(self.out, mp) if resumed else Mapper(mp)
@@ -80,6 +92,14 @@ class MapperNode(Node):
         self.create_subscription(PointCloud2,
                                  topic('/{parent}/laser/points').name_for(parent=p.parent_name),
                                  self.on_scan, qos.SCAN)
+        self.goal_paths: dict = {}                     # robot -> {goal_id: (N, 3) path}
+        for r in [p.parent_name, *p.child_names]:
+            self.goal_paths[r] = {}
+            self.create_subscription(PathMsg, topic('/{robot}/cmd_path').name_for(robot=r),
+                                     lambda msg, r=r: self.on_cmd_path(r, msg), qos.COMMAND)
+            self.create_subscription(DiagnosticStatus,
+                                     topic('/{robot}/driver_status').name_for(robot=r),
+                                     lambda msg, r=r: self.on_driver(r, msg), qos.STATUS)
         self.create_service(Trigger, SERVICES['/mapper/save'].name, self.on_save)
         self.publish()
         n = len(self.core.scan_records)
@@ -118,6 +138,36 @@ class MapperNode(Node):
             self.get_logger().error(f'scan {scan_id} rejected: {err}')
             return
         self.integrate(scan_id, stamp, pts)
+
+    def on_cmd_path(self, robot: str, msg):
+        goal_id = str(stamp_to_ns(msg.header.stamp))
+        try:
+            xy = path_from_msg(msg, expected_frame=self.p.map_frame)
+        except (PoseError, ValueError) as err:
+            self.get_logger().error(f'{robot}: cmd_path goal {goal_id} not kept as traversed '
+                                    f'space: {err}')
+            return
+        paths = self.goal_paths[robot]
+        paths[goal_id] = xy
+        while len(paths) > 20:                         # the latest goals of each robot
+            paths.pop(next(iter(paths)))
+
+    def on_driver(self, robot: str, msg):
+        v = {kv.key: kv.value for kv in msg.values}
+        goal_id = v.get('goal_id', '')
+        if v.get('state') != 'arrived' or (robot, goal_id) in self.core.traversals:
+            return
+        xy = self.goal_paths[robot].pop(goal_id, None)
+        if xy is None or len(xy) == 0:
+            return
+        try:
+            n = self.core.add_traversed(xy, robot=robot, goal_id=goal_id)
+        except MapperError as err:
+            self.get_logger().error(f'{robot}: goal {goal_id} not kept as traversed space: '
+                                    f'{err}')
+            return
+        self.get_logger().info(f'{robot} arrived (goal {goal_id}): {len(xy)} poses, {n} cells '
+                               f'within {self.p.traversed_radius_m} m kept free')
 
     def pose_at(self, stamp_ns: int):
         best = None
@@ -163,6 +213,7 @@ class MapperNode(Node):
         vals = {'scans': st.n_scans, 'map_stamp_ns': self.map_stamp_ns, 'voxels': st.n_voxels,
                 'points': st.n_points, 'dropped_nan': st.n_nan_dropped,
                 'dropped_outside': st.n_outside_dropped, 'pending': len(self.pending),
+                'traversed_paths': len(self.core.traversals),
                 'out_dir': self.p.out_dir}
         msg.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
         self.status_pub.publish(msg)
