@@ -39,7 +39,7 @@ import numpy as np
 from cps_msgs_py.errors import FieldError
 from cps_planner.campaign import PARENT_STRATEGIES
 from cps_planner.core.cps_cycle import (cycle_actions, Drive, Measure, PlanStep,
-                                         recovery_actions, retrace, Scan)
+                                         plan_outcome, recovery_actions, retrace, Scan)
 
 TIMING_KEYS = ('wall_s', 'plan_ms_p50', 'plan_ms_p95', 'time_s')   # differ run to run
 NODES = ('world_node', 'total_station_node', 'laser_scanner_node', 'localizer_node',
@@ -354,7 +354,7 @@ class _Engine:
             resolution=m.resolution, frame_id=m.map_frame, voxel_size_m=m.voxel_size_m,
             z_min_m=m.z_min_m, z_max_m=m.z_max_m, min_hits=m.min_hits,
             clear_occupied=m.clear_occupied, n_azimuth_bins=m.n_azimuth_bins,
-            free_max_range_m=m.free_max_range_m))
+            free_max_range_m=m.free_max_range_m, traversed_radius_m=m.traversed_radius_m))
         self.planner = build_cps_planner(ns['parent_planner_node'], ns['child_planner_node'])
         # coverage as cps-campaign counts it: cells reachable with the shared robot_radius_m
         # (0.3 m unless set for every node), not the simulated footprint
@@ -373,6 +373,7 @@ class _Engine:
         self.phase, self.reason = 'running', ''
         self.queue: list = []
         self.scans = self.cycle = self.retries = self.subgoal_retrievals = 0
+        self.drives = 0
         self.last_fix: dict = {}
         self.last_paths: dict = {}     # robot -> the (N, 2) path it was last sent along
         self.stale: set = set()
@@ -506,11 +507,9 @@ class _Engine:
             self.time_s['plan'] += time.perf_counter() - t0
             self.plan_ms.append(float(cp.stages_ms['total_ms']))
             self.last_plan = (key, cp)
-        if cp.state == 'done':
-            self.finish(f'planner done: {cp.reason or "nothing left to scan"}')
-            return
-        if cp.state != 'planned':
-            self.failure(f'planner: {cp.state}: {cp.reason}')
+        outcome, why = plan_outcome(cp.state, cp.reason, self.stale)
+        if outcome != 'run':
+            (self.finish if outcome == 'finish' else self.failure)(why)
             return
         if cp.parent.analysis is not None:
             self.analysis = (self.map_version, cp.parent.analysis)
@@ -593,6 +592,10 @@ class _Engine:
                 self._track(f'/sim/{r}/true_pose', rb.x, rb.y)
         self.sim_s += used
         self.time_s['drive_sim'] += time.perf_counter() - t1
+        self.drives += 1
+        for r in commanded:                  # as mapper_node on each driver's 'arrived'
+            if team.robot(r).state == 'arrived':
+                self.mapper.add_traversed(self.last_paths[r], robot=r, goal_id=str(self.drives))
         if not team.all_settled:
             for r in commanded:
                 team.robot(r).stop('timed out')

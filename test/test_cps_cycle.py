@@ -3,7 +3,7 @@ of a robot that was not located again, and the recovery after a failed action.""
 import numpy as np
 import pytest
 
-from cps_planner.core.cps_cycle import Drive, Measure, recovery_actions, retrace
+from cps_planner.core.cps_cycle import Drive, Measure, plan_outcome, recovery_actions, retrace
 
 
 def test_retrace_starts_at_the_foot_of_the_odometry_and_ends_at_the_start():
@@ -25,3 +25,15 @@ def test_recovery_returns_children_first_then_the_parent():
     # a robot never located has nowhere to return to; nobody stale: nothing to do
     assert recovery_actions({'child3'}, fix) == []
     assert recovery_actions(set(), fix) == []
+
+
+def test_plan_outcome_unreachable_ends_only_with_everyone_located():
+    assert plan_outcome('planned', '', set()) == ('run', '')
+    assert plan_outcome('done', 'nothing left to see', {'child1'}) == \
+        ('finish', 'planner done: nothing left to see')
+    what, why = plan_outcome('unreachable', 'no station ahead', set())
+    assert what == 'finish' and 'nothing left to scan is reachable: no station ahead' in why
+    # a robot not located since it moved is brought back first: the answer may change
+    assert plan_outcome('unreachable', 'no station ahead', {'parent'}) == \
+        ('fail', 'planner: unreachable: no station ahead')
+    assert plan_outcome('error', 'bad grid', set()) == ('fail', 'planner: error: bad grid')

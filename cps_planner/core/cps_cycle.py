@@ -98,3 +98,19 @@ def recovery_actions(stale, last_fix: dict, parent_name: str = 'parent') -> list
     if parent_name in back:
         out += [Drive({parent_name: back[parent_name]}, -2), Measure('resection', -1)]
     return out
+
+
+def plan_outcome(state: str, reason: str, stale) -> tuple[str, str]:
+    """What the coordinator does with a planner answer: ('run', '') for 'planned';
+    ('finish', why) for 'done', and for 'unreachable' when every robot has been located
+    where it stands (`stale` empty): the planner is deterministic, so the same inputs give
+    the same answer and nothing left to scan can be reached with the CPS constraints;
+    ('fail', why) otherwise (a robot not located again is brought back first, then the
+    planner asked again)."""
+    if state == 'planned':
+        return 'run', ''
+    if state == 'done':
+        return 'finish', f'planner done: {reason or "nothing left to scan"}'
+    if state == 'unreachable' and not stale:
+        return 'finish', f'planner done: nothing left to scan is reachable: {reason}'
+    return 'fail', f'planner: {state}: {reason}'

@@ -32,7 +32,7 @@ from cps_msgs_py.pose import path_from_msg, path_to_msg, pose_from_msg, pose_sta
     PoseError, stamp_to_ns
 from cps_msgs_py.topics import MAP_FRAME, SERVICES, topic
 from cps_planner.core.cps_cycle import (cycle_actions, Drive, Measure, PlanStep,
-                                         recovery_actions, retrace, Scan)
+                                         plan_outcome, recovery_actions, retrace, Scan)
 
 PARAMS = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
@@ -422,14 +422,10 @@ class CoordinatorNode(Node):
         plan_ns = int(st.get('plan_stamp_ns', -1))
         if plan_ns <= self.plan_seen_before:
             return
-        state = st.get('state')
-        if state == 'done':
+        outcome, why = plan_outcome(st.get('state'), st.get('reason', ''), self.stale)
+        if outcome != 'run':
             self.last_plan_ns = plan_ns
-            self.finish(f'planner done: {st.get("reason", "nothing left to scan")}')
-            return
-        if state != 'planned':
-            self.last_plan_ns = plan_ns
-            self.failure(f'planner: {state}: {st.get("reason", "")}')
+            (self.finish if outcome == 'finish' else self.failure)(why)
             return
         sub = self.subgoals
         if sub is None or stamp_to_ns(sub.header.stamp) != plan_ns or any(
