@@ -203,3 +203,32 @@ def test_exploration_campaign_on_shared_maps(path):
     else:
         n, plan, known = _campaign(truth, 3)
         assert n == 3 and not plan.done
+
+
+def test_capped_clusters_checked_again_before_nothing_left():
+    """With the cluster cap reached, "nothing left to see" is only said after the band is
+    clustered again with up to final_k_max clusters: one centroid for two border fragments
+    may see little while one of the fragments still hides a lot."""
+    known, start = _two_frontiers()
+
+    def plan(k_max, final_k_max, min_gain):
+        return ParentPlanner(ParentParams(
+            min_gain_cells=min_gain, final_k_max=final_k_max,
+            frontier=FrontierParams(k_max=k_max))).plan(known, start, seed=0)
+    wide = plan(8, 8, 0.0)
+    one = plan(1, 1, 0.0)
+    assert one.frontier.k == 1 and wide.frontier.k >= 2
+    s_one, s_best = float(one.new_cells.max()), float(wide.new_cells.max())
+    assert s_best > s_one + 100          # the map has what the test needs
+    gate = 0.5 * (s_one + s_best)
+    capped = plan(1, 1, gate)
+    assert capped.done and capped.reason.startswith('nothing left to see')
+    checked = plan(1, 8, gate)
+    assert not checked.done and checked.frontier.k == wide.frontier.k
+    # the same candidates as clustering with 8 from the start, the best one above the gate
+    best = int(np.argmax(np.where(wide.new_cells >= gate, wide.score, -np.inf)))
+    assert np.array_equal(checked.candidates_xy, wide.candidates_xy)
+    assert np.allclose(checked.target_xy, wide.candidates_xy[best])
+    assert checked.stages_ms['frontier_final'] > 0
+    # a cap that was not reached is not checked again
+    assert 'frontier_final' not in plan(8, 96, 1e9).stages_ms

@@ -13,7 +13,11 @@ With these units beta * S (thousands of cells) dominates, 1/P is O(1) and alpha 
 unless alpha is raised: see the report of the parent planner.
 
 Only candidates with R = 1 and S >= `min_gain_cells` may be chosen; when none is left (no
-border, no reachable border band, or nothing left to see) the plan says `done=True`.
+border, no reachable border band, or nothing left to see) the plan says `done=True`. The
+cluster count is capped at `frontier.k_max` to bound a cycle's cost; before it says "nothing
+left to see" with the cap reached, the planner clusters the band again with up to
+`final_k_max` clusters and scores those candidates (a long border late in a campaign has more
+fragments than the cap, and one centroid for several fragments may see nothing new).
 Deterministic given `seed`. No rclpy.
 """
 from __future__ import annotations
@@ -55,6 +59,7 @@ class ParentParams:
     min_travel_m: float = 0.1       # L is clamped to at least this (guards L = 0)
     geodesic_factor: int = 0        # block factor of the travel-distance graph; 0 = auto
     geodesic_max_nodes: int = 20_000  # auto factor: about this many graph nodes at most
+    final_k_max: int = 96           # cluster cap of the check before "nothing left to see"
     # (L enters Eq. 1 only as alpha / L; accuracy of the coarse factors: geodesic.py)
     map: MapParams = field(default_factory=MapParams)
     frontier: FrontierParams = field(default_factory=FrontierParams)
@@ -67,6 +72,7 @@ class ParentParams:
         _check('min_travel_m', self.min_travel_m, strict=True)
         _check('geodesic_factor', self.geodesic_factor, integer=True)
         _check('geodesic_max_nodes', self.geodesic_max_nodes, lo=1, integer=True)
+        _check('final_k_max', self.final_k_max, lo=1, integer=True)
         m = self.map
         _check('map.robot_radius_m', m.robot_radius_m)
         f = self.frontier
@@ -182,7 +188,7 @@ class ParentPlanner:
         def lap(name):
             nonlocal t
             now = time.perf_counter()
-            stages[name] = (now - t) * 1e3
+            stages[name] = stages.get(name, 0.0) + (now - t) * 1e3
             t = now
 
         if not isinstance(grid, GridMap):
@@ -234,27 +240,42 @@ class ParentPlanner:
             # maps its p95 error is <= 2.1 (factor 3: <= 1.3) cells + 1 % of the path
             factor = 4
         geo = geodesic(reach, start, ana.resolution, factor=int(factor))
-        travel = geo.at(cands[:, 0], cands[:, 1])
-        lap('geodesic')
-        clear = ana.clearance_at(cands[:, 0], cands[:, 1],
-                                 window_m=p.frontier.band_m + 4 * ana.resolution)
-        r = reach[cands[:, 1], cands[:, 0]] & np.isfinite(travel) & (clear > 0)
-        lap('clearance')
-        gain = expected_new_cells(ana, cands, p.gain)
-        s = gain.new_cells
-        lap('gain')
-        with np.errstate(divide='ignore'):
-            pot = np.where(clear > 0, 1.0 / clear, np.inf)
-        ll = np.maximum(travel, p.min_travel_m)
-        score = np.where(r, clear + p.alpha / ll + p.beta * s, 0.0)
-        eligible = r & (s >= p.min_gain_cells)
-        target = int(np.argmax(np.where(eligible, score, -np.inf))) if eligible.any() else None
-        lap('score')
+
+        def score_all(cands):
+            travel = geo.at(cands[:, 0], cands[:, 1])
+            lap('geodesic')
+            clear = ana.clearance_at(cands[:, 0], cands[:, 1],
+                                     window_m=p.frontier.band_m + 4 * ana.resolution)
+            r = reach[cands[:, 1], cands[:, 0]] & np.isfinite(travel) & (clear > 0)
+            lap('clearance')
+            gain = expected_new_cells(ana, cands, p.gain)
+            s = gain.new_cells
+            lap('gain')
+            with np.errstate(divide='ignore'):
+                pot = np.where(clear > 0, 1.0 / clear, np.inf)
+            ll = np.maximum(travel, p.min_travel_m)
+            score = np.where(r, clear + p.alpha / ll + p.beta * s, 0.0)
+            eligible = r & (s >= p.min_gain_cells)
+            target = int(np.argmax(np.where(eligible, score, -np.inf))) \
+                if eligible.any() else None
+            lap('score')
+            return dict(reachable=r, potential_per_m=pot, clearance_m=clear, travel_m=travel,
+                        new_cells=s, score=score, eligible=eligible, geodesic=geo, gain=gain,
+                        target=target)
+
+        terms = score_all(cands)
+        if terms['target'] is None and fr.k >= p.frontier.k_max and \
+                p.final_k_max > p.frontier.k_max:
+            from dataclasses import replace
+            fr = find_frontier(ana, reach, replace(p.frontier, k_max=p.final_k_max),
+                               int(seed))
+            lap('frontier_final')
+            cands = fr.candidates_ij
+            terms = score_all(cands)
+        target = terms['target']
         reason = '' if target is not None else \
             f'nothing left to see: every candidate expects < {p.min_gain_cells} new cells'
-        return finish(reason, cands, reachable=r, potential_per_m=pot, clearance_m=clear,
-                      travel_m=travel, new_cells=s, score=score, eligible=eligible,
-                      geodesic=geo, gain=gain, target=target)
+        return finish(reason, cands, **terms)
 
     def _check_pose(self, grid: GridMap, parent_xy) -> tuple[float, float]:
         try:
