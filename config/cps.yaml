@@ -84,6 +84,7 @@ mapper_node:
     clear_occupied: false  # later scans may free occupied cells (majority vote; off: a static world, and grazing rays would free true wall cells)
     n_azimuth_bins: 1800  # free-range profile bins per scan [8, 100000]
     free_max_range_m: 30.0  # cells farther from the scanner are not freed, m [0.1, 1000.0]
+    traversed_radius_m: 0.4  # cells this close to a path a robot drove to its end stay free, unless occupied when it drove (0: off), m [0.0, 10.0]
     out_dir: ''  # folder for scans/, model.ply and map.yaml (empty: memory only)
     model_max_points: 200000  # points in the /mapper/model preview [0, 10000000]
 
@@ -101,6 +102,7 @@ parent_planner_node:
     border_band_m: 1.5  # candidates lie closer than this to the border, m [0.1, 50.0]
     cluster_length_m: 5.0  # one K-means cluster per this much border, m [0.1, 10000.0]
     k_max: 16  # at most this many candidates [1, 1000]
+    final_k_max: 96  # before "nothing left to see" with k_max clusters, the band is clustered again with up to this many [1, 10000]
     min_fragment_m: 0.5  # border fragments shorter than this are ignored, m [0.0, 100.0]
 
 child_planner_node:
@@ -112,12 +114,13 @@ child_planner_node:
     child_strategy: 'error_aware'  # error_aware | eq2 | random | angle_only | distance_only (eq2: the paper's Eq. 2)
     alpha_c: .nan  # Eq. 2 angle weight (NaN: from child_strategy)
     beta_c: .nan  # Eq. 2 distance weight (NaN: from child_strategy)
+    min_line_angle_deg: .nan  # least angle between two children seen from the current and the target station, degrees (NaN: from child_strategy, 5 for random, else 20)
     d_target_m: 3.0  # Eq. 2 target distance D_t, m [0.0, 1000.0]
     theta_target_deg: 90.0  # Eq. 2 target angle theta_t, degrees [0.0, 180.0]
     min_separation_m: 1.0  # least distance between two children, m [0.0, 100.0]
     ts_min_range_m: 1.3  # total station shortest distance, m [0.0, 100.0]
     ts_max_range_m: 30.0  # total station working distance used for planning, m [1.0, 3000.0]
-    ts_range_margin_m: 0.4  # children are planned this far inside the working distance, for arrival and pose errors, m [0.0, 100.0]
+    ts_range_margin_m: 0.2  # children are planned this far inside the working distance, for arrival and pose errors, m [0.0, 100.0]
     unknown_blocks_sight: true  # unknown cells block robot-to-robot sight
     subgoal_step_m: 3.0  # extra subgoal stations every this many m of path [0.1, 100.0]
     max_target_tries: 5  # candidates tried when one is unreachable with CPS [1, 100]

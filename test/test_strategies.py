@@ -94,18 +94,33 @@ def test_candidate_order_rules():
     assert candidate_order(plan, 'nearest_frontier').tolist() == [3, 0, 1]
 
 
+DEG20 = math.radians(20.0)
+
+
 @pytest.mark.parametrize('name, check', [
-    ('eq2', lambda c: c.strategy == 'score' and c.alpha_c == c.beta_c),
-    ('random', lambda c: c.strategy == 'random'),
+    ('eq2', lambda c: c.strategy == 'score' and c.alpha_c == c.beta_c
+     and c.min_line_angle_rad == DEG20),
+    # (a): no angle consideration beyond the least spread any plan may have
+    ('random', lambda c: c.strategy == 'random'
+     and math.isclose(c.min_line_angle_rad, math.radians(5.0))),
     ('angle_only', lambda c: c.strategy == 'score' and c.alpha_c >= 50 * c.beta_c),
-    ('distance_only', lambda c: c.strategy == 'score' and c.beta_c >= 50 * c.alpha_c),
-    ('error_aware', lambda c: c.strategy == 'error_aware'),
+    ('distance_only', lambda c: c.strategy == 'score' and c.beta_c >= 50 * c.alpha_c
+     and c.min_line_angle_rad == DEG20),
+    ('error_aware', lambda c: c.strategy == 'error_aware' and c.min_line_angle_rad == DEG20),
 ])
 def test_child_strategies_are_the_paper_conditions(name, check):
     cp = build_planner(_ns(CHILD, child_strategy=name), child=True)
     c = cp.params.child
     assert check(c)
     assert c.d_target_m == 3.0 and math.isclose(c.theta_target_rad, math.pi / 2)
+
+
+def test_min_line_angle_parameter_overrides_the_strategy():
+    c = build_planner(_ns(CHILD, child_strategy='random', min_line_angle_deg=20.0),
+                      child=True).params.child
+    assert c.strategy == 'random' and math.isclose(c.min_line_angle_rad, DEG20)
+    with pytest.raises(SystemExit, match='min_line_angle_deg = 95.0'):
+        build_planner(_ns(CHILD, min_line_angle_deg=95.0), child=True)
 
 
 def test_both_clis_offer_every_strategy(capsys):

@@ -41,7 +41,10 @@ from cps_planner.core.visibility import VisibilityParams
 
 CHILD_STRATEGIES = {   # the paper's conditions of Section V-A-2, plus ours (Eq. 2 weights)
     'eq2': dict(alpha_c=1.0, beta_c=1.0, strategy='score'),            # (b) alpha_c = beta_c
-    'random': dict(strategy='random'),                                 # (a)
+    # (a) "randomly without Eq. (2) so that the positioning is valid for CPS": no angle
+    # consideration beyond the least spread any plan may have (the 5 deg floor of the
+    # planner's relaxation; the localizer refuses 1 deg)
+    'random': dict(strategy='random', min_line_angle_rad=math.radians(5.0)),
     'angle_only': dict(alpha_c=1.0, beta_c=0.01, strategy='score'),    # (c) alpha_c >> beta_c
     'distance_only': dict(alpha_c=0.01, beta_c=1.0, strategy='score'),  # (d) alpha_c << beta_c
     'error_aware': dict(strategy='error_aware'),   # least predicted parent error (ours)
@@ -70,6 +73,8 @@ PARENT = SHARED + [
           (0.1, 50.0)),
     Param('cluster_length_m', 5.0, 'one K-means cluster per this much border, m', (0.1, 1e4)),
     Param('k_max', 16, 'at most this many candidates', (1, 1000)),
+    Param('final_k_max', 96, 'before "nothing left to see" with k_max clusters, the band is '
+          'clustered again with up to this many', (1, 10000)),
     Param('min_fragment_m', 0.5, 'border fragments shorter than this are ignored, m',
           (0.0, 100.0)),
 ]
@@ -78,13 +83,16 @@ CHILD = SHARED + [
           "distance_only (eq2: the paper's Eq. 2)"),
     Param('alpha_c', float('nan'), 'Eq. 2 angle weight (NaN: from child_strategy)'),
     Param('beta_c', float('nan'), 'Eq. 2 distance weight (NaN: from child_strategy)'),
+    Param('min_line_angle_deg', float('nan'), 'least angle between two children seen from '
+          'the current and the target station, degrees (NaN: from child_strategy, 5 for '
+          'random, else 20)'),
     Param('d_target_m', 3.0, 'Eq. 2 target distance D_t, m', (0.0, 1000.0)),
     Param('theta_target_deg', 90.0, 'Eq. 2 target angle theta_t, degrees', (0.0, 180.0)),
     Param('min_separation_m', 1.0, 'least distance between two children, m', (0.0, 100.0)),
     Param('ts_min_range_m', 1.3, 'total station shortest distance, m', (0.0, 100.0)),
     Param('ts_max_range_m', 30.0, 'total station working distance used for planning, m',
           (1.0, 3000.0)),
-    Param('ts_range_margin_m', 0.4, 'children are planned this far inside the working '
+    Param('ts_range_margin_m', 0.2, 'children are planned this far inside the working '
           'distance, for arrival and pose errors, m', (0.0, 100.0)),
     Param('unknown_blocks_sight', True, 'unknown cells block robot-to-robot sight'),
     Param('subgoal_step_m', 3.0, 'extra subgoal stations every this many m of path',
@@ -113,6 +121,7 @@ def build_planner(p, child: bool) -> CpsPlanner:
         rule = PARENT_RULE[_strategy(p)]
         parent = ParentParams(
             alpha=p.alpha, beta=p.beta, min_gain_cells=p.min_gain_cells, map=m,
+            final_k_max=p.final_k_max,
             frontier=FrontierParams(band_m=p.border_band_m, cluster_length_m=p.cluster_length_m,
                                     k_max=p.k_max, min_fragment_m=p.min_fragment_m),
             gain=GainParams(range_m=p.scanner_range_m))
@@ -126,6 +135,11 @@ def build_planner(p, child: bool) -> CpsPlanner:
             cs['alpha_c'] = p.alpha_c
         if math.isfinite(p.beta_c):
             cs['beta_c'] = p.beta_c
+        if math.isfinite(p.min_line_angle_deg):
+            if not 0.0 <= p.min_line_angle_deg < 90.0:
+                raise SystemExit(f'parameter min_line_angle_deg = {p.min_line_angle_deg!r}: '
+                                 'must be in [0, 90)')
+            cs['min_line_angle_rad'] = math.radians(p.min_line_angle_deg)
         kw = dict(
             child=ChildParams(d_target_m=p.d_target_m,
                               theta_target_rad=math.radians(p.theta_target_deg),
