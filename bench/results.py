@@ -707,7 +707,7 @@ With the paper's alpha = 0.01, `min_travel` would pick by clearance alone, not b
 | `error_aware` | none: least predicted parent error | ours |
 
 Every child strategy keeps the same constraints: the AND region (visible from both
-stations, 1.7–29.6 m from each: the total station's 1.3–30 m less a 0.4 m margin for
+stations, 1.5–29.8 m from each: the total station's 1.3–30 m less a 0.2 m margin for
 arrival errors, reachable), 1 m between children, and lines of sight at least 20 deg apart
 (modulo 180 deg) seen from the new station and from the current one (the localizer refuses
 near-collinear resections, and a parent not located at the new station is resected again at
@@ -865,7 +865,7 @@ and the planner never plans through it.
   because with beta = 0 it ignores S completely and takes many small steps.
 - **Subgoal retrievals.** {{parent_paper.subgoals}} per campaign with `paper` against the
   paper's 4: most likely because our world puts more buildings between far targets (the
-  children's AND region must also be reachable by the children and 1.7–29.6 m from both
+  children's AND region must also be reachable by the children and 1.5–29.8 m from both
   stations); we have not measured this against the paper's world, which is not available.
 - **Random child placement (a)** is not clearly worse than (b) here; see section 2: the
   paper's noise model and its random draws are not given; ours draws valid placements only
