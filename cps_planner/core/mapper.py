@@ -601,27 +601,12 @@ class Mapper:
             params = MapperParams(**{k: v for k, v in doc.items() if k in known})
         params = replace(params, out_dir=str(root))
         m = cls(params, _resume=True)
-        side = []
-        for f in m._scan_dir.glob('scan_*.json'):
-            try:
-                meta = json.loads(f.read_text())
-            except (OSError, ValueError) as exc:
-                raise MapperError('scan sidecar', str(f), f'unreadable: {exc}') from None
-            if meta.get('format') != _SCAN_FORMAT:
-                raise MapperError('scan sidecar', str(f), 'unknown format')
-            side.append((int(meta['seq']), f, meta))
+        side = [(int(meta['seq']), f, meta) for f, meta in
+                _read_records(m._scan_dir, 'scan_*.json', _SCAN_FORMAT, 'scan sidecar')]
         side.sort(key=lambda t: t[0])
-        trav = []
-        if m._trav_dir is not None and m._trav_dir.is_dir():
-            for f in m._trav_dir.glob('path_*.json'):
-                try:
-                    doc = json.loads(f.read_text())
-                except (OSError, ValueError) as exc:
-                    raise MapperError('traversed path', str(f), f'unreadable: {exc}') from None
-                if doc.get('format') != _TRAVERSED_FORMAT:
-                    raise MapperError('traversed path', str(f), 'unknown format')
-                trav.append((int(doc['seq']), int(doc['after_scans']), doc))
-            trav.sort(key=lambda t: t[0])
+        trav = [(int(doc['seq']), int(doc['after_scans']), doc) for _, doc in
+                _read_records(m._trav_dir, 'path_*.json', _TRAVERSED_FORMAT, 'traversed path')]
+        trav.sort(key=lambda t: t[0])
 
         def replay_traversed(n_scans):
             while trav and trav[0][1] <= n_scans:
@@ -984,6 +969,23 @@ def _read_scan_pcd(path) -> np.ndarray | None:
     if n < 0 or rec.size != n * len(names):
         return None
     return rec.reshape(n, len(names))[:, :3]
+
+
+def _read_records(folder: Path | None, pattern: str, fmt: str, what: str) -> list:
+    """(file, document) of every JSON record `folder/pattern` of format `fmt`; a missing
+    folder has none. An unreadable or foreign record raises MapperError naming the file."""
+    out = []
+    if folder is None or not folder.is_dir():
+        return out
+    for f in folder.glob(pattern):
+        try:
+            doc = json.loads(f.read_text())
+        except (OSError, ValueError) as exc:
+            raise MapperError(what, str(f), f'unreadable: {exc}') from None
+        if not isinstance(doc, dict) or doc.get('format') != fmt:
+            raise MapperError(what, str(f), 'unknown format')
+        out.append((f, doc))
+    return out
 
 
 def _fsync_path(path):
