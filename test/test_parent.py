@@ -232,3 +232,25 @@ def test_capped_clusters_checked_again_before_nothing_left():
     assert checked.stages_ms['frontier_final'] > 0
     # a cap that was not reached is not checked again
     assert 'frontier_final' not in plan(8, 96, 1e9).stages_ms
+
+
+def test_scanned_stations_are_not_chosen_again():
+    """A station scanned before sees nothing new in a static world, whatever S expects: the
+    candidates within rescan_radius_m of one are not eligible; the next best is chosen."""
+    known, start = _two_frontiers()
+    planner = ParentPlanner()
+    first = planner.plan(known, start, seed=0)
+    assert not first.done
+    again = planner.plan(known, start, seed=0, scanned_xy=[start, first.target_xy])
+    assert not again.done
+    assert math.dist(again.target_xy, first.target_xy) > 0.5
+    near = np.hypot(*(first.candidates_xy - np.array(first.target_xy)).T) <= 0.5
+    assert not again.eligible[near].any()
+    ok = first.eligible & ~near
+    assert np.allclose(again.target_xy, first.candidates_xy[int(np.argmax(
+        np.where(ok, first.score, -np.inf)))])
+    # every candidate scanned: done, and the reason says why
+    every = planner.plan(known, start, seed=0, scanned_xy=first.candidates_xy)
+    assert every.done and 'within 0.5 m of a scan station' in every.reason
+    with pytest.raises(PlanningError, match=r"'scanned_xy\[1\]'"):
+        planner.plan(known, start, seed=0, scanned_xy=[start, (1.0, math.nan)])

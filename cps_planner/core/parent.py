@@ -18,6 +18,9 @@ cluster count is capped at `frontier.k_max` to bound a cycle's cost; before it s
 left to see" with the cap reached, the planner clusters the band again with up to
 `final_k_max` clusters and scores those candidates (a long border late in a campaign has more
 fragments than the cap, and one centroid for several fragments may see nothing new).
+Candidates within `rescan_radius_m` of a station scanned before (`scanned_xy`) are not
+eligible: in a static world a second scan from there sees what the first saw, whatever S
+(a 2D estimate) expects - without this a campaign can scan one spot for ever.
 Deterministic given `seed`. No rclpy.
 """
 from __future__ import annotations
@@ -60,6 +63,7 @@ class ParentParams:
     geodesic_factor: int = 0        # block factor of the travel-distance graph; 0 = auto
     geodesic_max_nodes: int = 20_000  # auto factor: about this many graph nodes at most
     final_k_max: int = 96           # cluster cap of the check before "nothing left to see"
+    rescan_radius_m: float = 0.5    # candidates this close to a scan station are not chosen
     # (L enters Eq. 1 only as alpha / L; accuracy of the coarse factors: geodesic.py)
     map: MapParams = field(default_factory=MapParams)
     frontier: FrontierParams = field(default_factory=FrontierParams)
@@ -73,6 +77,7 @@ class ParentParams:
         _check('geodesic_factor', self.geodesic_factor, integer=True)
         _check('geodesic_max_nodes', self.geodesic_max_nodes, lo=1, integer=True)
         _check('final_k_max', self.final_k_max, lo=1, integer=True)
+        _check('rescan_radius_m', self.rescan_radius_m)
         m = self.map
         _check('map.robot_radius_m', m.robot_radius_m)
         f = self.frontier
@@ -176,11 +181,13 @@ class ParentPlanner:
         if not isinstance(self.params, ParentParams):
             raise PlanningError('params', type(self.params).__name__, 'must be ParentParams')
 
-    def plan(self, grid: GridMap, parent_xy, seed: int = 0) -> ParentPlan:
-        """Plan from the parent at `parent_xy` (x, y metres in the grid's frame) on `grid`.
-        Raises PlanningError for a bad pose (NaN, off the grid, in an occupied or unknown
-        cell, no traversable cell within reach) or bad arguments."""
+    def plan(self, grid: GridMap, parent_xy, seed: int = 0, scanned_xy=None) -> ParentPlan:
+        """Plan from the parent at `parent_xy` (x, y metres in the grid's frame) on `grid`;
+        `scanned_xy` ((M, 2) m or None): the stations scanned so far. Raises PlanningError
+        for a bad pose (NaN, off the grid, in an occupied or unknown cell, no traversable cell
+        within reach) or bad arguments."""
         p = self.params
+        scanned = self._check_scanned(scanned_xy)
         stages: dict[str, float] = {}
         t_all = time.perf_counter()
         t = t_all
@@ -256,6 +263,11 @@ class ParentPlanner:
             ll = np.maximum(travel, p.min_travel_m)
             score = np.where(r, clear + p.alpha / ll + p.beta * s, 0.0)
             eligible = r & (s >= p.min_gain_cells)
+            if scanned.shape[0] and p.rescan_radius_m > 0:
+                x, y = ana.grid.cell_to_world(cands[:, 0], cands[:, 1])
+                d2 = (np.subtract.outer(np.asarray(x, float), scanned[:, 0]) ** 2
+                      + np.subtract.outer(np.asarray(y, float), scanned[:, 1]) ** 2)
+                eligible &= d2.min(axis=1) > p.rescan_radius_m ** 2
             target = int(np.argmax(np.where(eligible, score, -np.inf))) \
                 if eligible.any() else None
             lap('score')
@@ -274,8 +286,24 @@ class ParentPlanner:
             terms = score_all(cands)
         target = terms['target']
         reason = '' if target is not None else \
-            f'nothing left to see: every candidate expects < {p.min_gain_cells} new cells'
+            f'nothing left to see: every candidate expects < {p.min_gain_cells} new cells' + (
+                f' or lies within {p.rescan_radius_m} m of a scan station'
+                if scanned.shape[0] and p.rescan_radius_m > 0 else '')
         return finish(reason, cands, **terms)
+
+    @staticmethod
+    def _check_scanned(scanned_xy) -> np.ndarray:
+        if scanned_xy is None:
+            return np.zeros((0, 2))
+        try:
+            a = np.asarray(scanned_xy, dtype=float).reshape(-1, 2)
+        except (TypeError, ValueError):
+            raise PlanningError('scanned_xy', scanned_xy, 'must be an (M, 2) array of x, y m')
+        bad = ~np.isfinite(a).all(axis=1)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise PlanningError(f'scanned_xy[{k}]', a[k].tolist(), 'must be finite')
+        return a
 
     def _check_pose(self, grid: GridMap, parent_xy) -> tuple[float, float]:
         try:

@@ -109,10 +109,12 @@ class CpsPlanner:
                                                         self.params.visibility, self.seed)
                 yield self._relaxed[key]
 
-    def plan_parent(self, grid: GridMap, parent_xy) -> tuple[ParentPlan, np.ndarray]:
+    def plan_parent(self, grid: GridMap, parent_xy, scanned_xy=None
+                    ) -> tuple[ParentPlan, np.ndarray]:
         """The parent half: Eq. (1) over the candidates, and the eligible candidates' (K, 2)
-        positions ranked best first under the parent rule."""
-        pp = self.parent_planner.plan(grid, parent_xy, seed=self.seed)
+        positions ranked best first under the parent rule. scanned_xy: the stations scanned
+        so far ((M, 2) m; their candidates are not eligible)."""
+        pp = self.parent_planner.plan(grid, parent_xy, seed=self.seed, scanned_xy=scanned_xy)
         if pp.done:
             return pp, np.zeros((0, 2))
         return pp, pp.candidates_xy[candidate_order(pp, self.params.parent_rule)]
@@ -186,11 +188,11 @@ class CpsPlanner:
             sub.steps, paths, stages
 
     def plan(self, grid: GridMap, parent_xy, children_xy, child_names=None,
-             parent_cov=None) -> CyclePlan:
+             parent_cov=None, scanned_xy=None) -> CyclePlan:
         """Both halves in one call (what planner_node composes from its two nodes);
-        parent_cov as for `plan_team`."""
+        parent_cov as for `plan_team`, scanned_xy as for `plan_parent`."""
         t0 = time.perf_counter()
-        pp, ranked = self.plan_parent(grid, parent_xy)
+        pp, ranked = self.plan_parent(grid, parent_xy, scanned_xy)
         stages = {f'parent_{k}': v for k, v in pp.stages_ms.items()}
         if pp.done:
             stages['total_ms'] = (time.perf_counter() - t0) * 1e3
