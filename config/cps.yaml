@@ -102,6 +102,7 @@ parent_planner_node:
     border_band_m: 1.5  # candidates lie closer than this to the border, m [0.1, 50.0]
     cluster_length_m: 5.0  # one K-means cluster per this much border, m [0.1, 10000.0]
     k_max: 16  # at most this many candidates [1, 1000]
+    rescan_radius_m: 0.5  # candidates this close to a scanned station (the mapper's /mapper/scan_poses) are not chosen, m [0.0, 100.0]
     final_k_max: 96  # before "nothing left to see" with k_max clusters, the band is clustered again with up to this many [1, 10000]
     min_fragment_m: 0.5  # border fragments shorter than this are ignored, m [0.0, 100.0]
 

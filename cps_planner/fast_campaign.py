@@ -491,12 +491,14 @@ class _Engine:
             t0 = time.perf_counter()
             grid = self.plan_grid()
             try:
+                scanned = np.array([s[1:3] for s in self.stations], dtype=float)
                 cp = self.planner.plan(grid, (px, py), kxy, self.children,
-                                       parent_cov=self.loc.parent_pose().cov)
+                                       parent_cov=self.loc.parent_pose().cov,
+                                       scanned_xy=scanned)
             except PlanningError as e:
                 self.time_s['plan'] += time.perf_counter() - t0
                 try:
-                    self.planner.plan_parent(grid, (px, py))
+                    self.planner.plan_parent(grid, (px, py), scanned)
                 except PlanningError:
                     # the parent planner node publishes no ranked target: the child planner
                     # node reports 'done'

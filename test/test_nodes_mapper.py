@@ -7,7 +7,7 @@ import signal
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid, Path
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
@@ -40,6 +40,7 @@ def mapper(tmp_path_factory):
         c = Client(dom)
         c.subscribe('/map', OccupancyGrid, qos.MAP)
         c.subscribe('/mapper/status', DiagnosticStatus, qos.STATUS)
+        c.subscribe('/mapper/scan_poses', PoseArray, qos.MAP)
         pose_pub = c.publisher('/parent/pose', PoseWithCovarianceStamped, qos.POSE)
         try:
             yield nodes, c, m, pose_pub, tmp
@@ -62,6 +63,11 @@ def test_scan_becomes_map_at_the_estimate(mapper):
     assert (col >= 65).any()
     assert len(list((tmp / 'run' / 'scans').glob('*.pcd'))) == 1
     assert st.values
+    # the scan's laser pose, for the planner (no target again where a scan was taken)
+    poses = c.wait_message('/mapper/scan_poses', 10, pred=lambda m: len(m.poses) == 1)
+    assert poses.header.frame_id == 'map'
+    q = poses.poses[0].position
+    assert (q.x, q.y, q.z) == pytest.approx((22.0, 30.0, 1.0), abs=1e-9)
 
 
 def test_driven_path_kept_as_traversed_space(mapper):

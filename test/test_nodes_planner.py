@@ -1,5 +1,6 @@
 """planner_node alone over real DDS: fed a map and poses by the test, it publishes a parent
 target and child targets that agree with the core's answer; bad input is rejected by name."""
+import math
 import sys
 
 import numpy as np
@@ -144,3 +145,43 @@ def test_bad_inputs_are_rejected_and_node_keeps_planning(planner):
     assert c.call(Trigger, '/planner/replan').success
     st = c.wait_message('/planner/status', 30, count=n + 1)
     assert _vals(st)['state'] == 'planned'
+
+
+def test_scanned_stations_are_not_chosen_again(planner):
+    """The mapper's /mapper/scan_poses: a station scanned before is no target; bad arrays
+    are rejected by name and the last good one is kept."""
+    nodes, c, proc, grid, world, *_ = planner
+    from geometry_msgs.msg import Pose, PoseArray
+    first = pose_from_msg(c.wait_message('/planner/parent_target', 10))
+    pub = c.publisher('/mapper/scan_poses', PoseArray, qos.MAP)
+    c.wait_subscribers(pub)
+
+    def poses(xys, frame='map'):
+        msg = PoseArray()
+        msg.header.frame_id = frame
+        for x, y in xys:
+            q = Pose()
+            q.position.x, q.position.y, q.orientation.w = float(x), float(y), 1.0
+            msg.poses.append(q)
+        return msg
+    scanned = [world.start_xy, (first.x_m, first.y_m)]
+    pub.publish(poses(scanned))
+    wait_for(lambda: 'scan poses: 2 station(s)' in proc.log_text(), 15, 'scan poses taken')
+    n = len(c.messages('/planner/parent_target'))
+    assert c.call(Trigger, '/planner/replan').success
+    tgt = pose_from_msg(c.wait_message('/planner/parent_target', 30, count=n + 1))
+    assert math.hypot(tgt.x_m - first.x_m, tgt.y_m - first.y_m) > 0.5
+    from rclpy.serialization import deserialize_message, serialize_message
+    wire = from_msg(deserialize_message(serialize_message(to_msg(grid)), OccupancyGrid))
+    pp, _ = _core_planner().plan_parent(wire, world.start_xy, np.array(scanned))
+    assert (tgt.x_m, tgt.y_m) == pytest.approx(pp.target_xy, abs=1e-6)
+    pub.publish(poses([(1.0, float('nan'))]))
+    wait_for(lambda: 'poses[0].position' in proc.log_text(), 15, 'NaN scan pose logged')
+    pub.publish(poses([(1.0, 2.0)], frame='odom'))
+    wait_for(lambda: "scan poses rejected: header.frame_id 'odom'" in proc.log_text(), 15,
+             'wrong frame logged')
+    n = len(c.messages('/planner/parent_target'))
+    assert c.call(Trigger, '/planner/replan').success
+    again = pose_from_msg(c.wait_message('/planner/parent_target', 30, count=n + 1))
+    assert (again.x_m, again.y_m) == pytest.approx((tgt.x_m, tgt.y_m), abs=1e-6)
+    assert proc.alive()

@@ -18,11 +18,12 @@ next scan.
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid, Path as PathMsg
 import numpy as np
 from rclpy.node import Node
@@ -33,7 +34,7 @@ from cps_msgs_py import qos
 from cps_msgs_py.cloud import CloudError, create_cloud, xyz
 from cps_msgs_py.grid import to_msg
 from cps_msgs_py.node_utils import declare, Param, run
-from cps_msgs_py.pose import path_from_msg, pose_from_msg, PoseError, stamp_to_ns
+from cps_msgs_py.pose import ns_to_stamp, path_from_msg, pose_from_msg, PoseError, stamp_to_ns
 from cps_msgs_py.topics import LASER_FRAME_SUFFIX, MAP_FRAME, robot_frame, SERVICES, topic
 from cps_planner.core.mapper import Mapper, MapperError, MapperParams
 from cps_sim.map_io import write_map_server
@@ -85,6 +86,7 @@ class MapperNode(Node):
         self.map_stamp_ns = max((r.stamp_ns for r in self.core.scan_records), default=0)
         self.map_pub = self.create_publisher(OccupancyGrid, '/map', qos.MAP)
         self.model_pub = self.create_publisher(PointCloud2, '/mapper/model', qos.MAP)
+        self.poses_pub = self.create_publisher(PoseArray, '/mapper/scan_poses', qos.MAP)
         self.status_pub = self.create_publisher(DiagnosticStatus, '/mapper/status', qos.STATUS)
         self.create_subscription(PoseWithCovarianceStamped,
                                  topic('/{robot}/pose').name_for(robot=p.parent_name),
@@ -201,6 +203,8 @@ class MapperNode(Node):
     # -- outputs ----------------------------------------------------------------------------
     def publish(self):
         g = self.core.grid(stamp_ns=self.map_stamp_ns)
+        # the scan poses first: a planner woken by the map finds them there
+        self.poses_pub.publish(self.scan_poses_msg())
         self.map_pub.publish(to_msg(g))
         if self.p.model_max_points > 0 and self.core.n_voxels:
             pts = self.core.model_points(max_points=self.p.model_max_points)
@@ -217,6 +221,18 @@ class MapperNode(Node):
                 'out_dir': self.p.out_dir}
         msg.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
         self.status_pub.publish(msg)
+
+    def scan_poses_msg(self) -> PoseArray:
+        msg = PoseArray()
+        msg.header.frame_id = self.p.map_frame
+        msg.header.stamp = ns_to_stamp(self.map_stamp_ns)
+        for r in self.core.scan_records:
+            x, y, z, yaw = r.pose
+            q = Pose()
+            q.position.x, q.position.y, q.position.z = float(x), float(y), float(z)
+            q.orientation.z, q.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+            msg.poses.append(q)
+        return msg
 
     def on_save(self, req, res):
         if self.out is None:

@@ -16,7 +16,7 @@ import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseArray, PoseStamped, PoseWithCovarianceStamped
 from nav_msgs.msg import OccupancyGrid, Path
 from nav_msgs.srv import GetPlan
 import numpy as np
@@ -73,6 +73,8 @@ PARENT = SHARED + [
           (0.1, 50.0)),
     Param('cluster_length_m', 5.0, 'one K-means cluster per this much border, m', (0.1, 1e4)),
     Param('k_max', 16, 'at most this many candidates', (1, 1000)),
+    Param('rescan_radius_m', 0.5, 'candidates this close to a scanned station (the '
+          'mapper\'s /mapper/scan_poses) are not chosen, m', (0.0, 100.0)),
     Param('final_k_max', 96, 'before "nothing left to see" with k_max clusters, the band is '
           'clustered again with up to this many', (1, 10000)),
     Param('min_fragment_m', 0.5, 'border fragments shorter than this are ignored, m',
@@ -121,7 +123,7 @@ def build_planner(p, child: bool) -> CpsPlanner:
         rule = PARENT_RULE[_strategy(p)]
         parent = ParentParams(
             alpha=p.alpha, beta=p.beta, min_gain_cells=p.min_gain_cells, map=m,
-            final_k_max=p.final_k_max,
+            final_k_max=p.final_k_max, rescan_radius_m=p.rescan_radius_m,
             frontier=FrontierParams(band_m=p.border_band_m, cluster_length_m=p.cluster_length_m,
                                     k_max=p.k_max, min_fragment_m=p.min_fragment_m),
             gain=GainParams(range_m=p.scanner_range_m))
@@ -208,6 +210,8 @@ class ParentPlannerNode(_MapInput, Node):
         p = self.p = declare(self, PARENT)
         self.core = build_planner(p, child=False)
         self._init_inputs([p.parent_name])
+        self.scanned_xy = np.zeros((0, 2))        # stations scanned so far (mapper)
+        self.create_subscription(PoseArray, '/mapper/scan_poses', self._on_scan_poses, qos.MAP)
         self.target_pub = self.create_publisher(PoseStamped, '/planner/parent_target', qos.PLAN)
         self.ranked_pub = self.create_publisher(Path, '/planner/ranked_targets', qos.PLAN)
         self.cand_pub = self.create_publisher(MarkerArray, '/planner/candidates', qos.MARKERS)
@@ -219,6 +223,22 @@ class ParentPlannerNode(_MapInput, Node):
         self.last_plan_ns = 0
         self.get_logger().info(f'parent planner ready: strategy {p.parent_strategy}, alpha '
                                f'{p.alpha}, beta {p.beta}, range {p.scanner_range_m} m')
+
+    def _on_scan_poses(self, msg):
+        if msg.header.frame_id != self.p.map_frame:
+            self.get_logger().error(f'scan poses rejected: header.frame_id '
+                                    f'{msg.header.frame_id!r}, expected {self.p.map_frame!r}')
+            return
+        xy = np.array([(q.position.x, q.position.y) for q in msg.poses], dtype=float)
+        bad = ~np.isfinite(xy).all(axis=1) if len(xy) else np.zeros(0, bool)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            self.get_logger().error(f'scan poses rejected: poses[{k}].position '
+                                    f'{xy[k].tolist()} must be finite')
+            return
+        self.scanned_xy = xy.reshape(-1, 2)
+        self.get_logger().info(f'scan poses: {len(self.scanned_xy)} station(s) scanned, not '
+                               f'chosen again within {self.p.rescan_radius_m} m')
 
     def on_inputs(self, why):
         if why == 'map' and self.grid is not None and self.p.parent_name in self.poses:
@@ -241,7 +261,7 @@ class ParentPlannerNode(_MapInput, Node):
         self.planned_map = self.map_stamp_ns
         t0 = time.perf_counter()
         try:
-            pp, ranked = self.core.plan_parent(self.grid, (x, y))
+            pp, ranked = self.core.plan_parent(self.grid, (x, y), self.scanned_xy)
         except PlanningError as e:
             self.get_logger().error(f'parent planning failed: {e}')
             msg = DiagnosticStatus(name='planner', hardware_id=self.get_name(), message='error')
