@@ -782,8 +782,8 @@ known positions, whose error is mostly the 2 mm range noise, so the heading erro
 2 mm over the baseline between the children. Eq. 2's distance term pulls both children to
 D_t = 3 m from the new station (short baselines: the error model's cost at 3 m is 2–4 times
 the cost at 10 m, figure below), while a uniform draw over an AND region that reaches up to
-30 m rarely puts both children that close; once the near-collinear draws are excluded, a
-random placement is about as good as Eq. 2's. `distance_only` (condition (d), D_t = 3 m and no
+30 m rarely puts both children that close; once the near-collinear draws are excluded,
+what random placement loses on angles it partly wins back on baselines. `distance_only` (condition (d), D_t = 3 m and no
 angle term) is the worst
 ({{child_distance_only.sigma}} mm predicted), as in the paper; `angle_only` (condition (c))
 is close to `eq2`.
@@ -838,10 +838,12 @@ doors and corridors make robots touch walls that the map places a cell off, chil
 sight of the station, or no station along a path has a valid AND region (the table below
 lists each campaign and its last failure). Where a campaign failed, its *scans to 0.99* is
 missing (the "reached 0.99" columns count the campaigns that got there) and the medians
-are over the others. A campaign marked *capped* hit the bench's guard of {{max_scans}}
-scans: the parent planner chose the same target again and again because its expected new
-area S (a 2D ray cast with unknown as free) stays above `min_gain_cells` while the 3D scan
-from there never shows those cells; nothing in Eq. 1 remembers a target already scanned.
+are over the others. A campaign marked *capped* would have hit the bench's guard of
+{{max_scans}} scans. Earlier versions did, choosing the same target again and again because
+its expected new area S (a 2D ray cast with unknown as free) stays above `min_gain_cells`
+while the 3D scan from there never shows those cells; the parent planner now takes the
+mapper's scan stations (`/mapper/scan_poses`) and never chooses a candidate within 0.5 m of
+one (`rescan_radius_m`).
 
 ### The product's defaults on every map: `paper` parent, `error_aware` children
 
@@ -878,9 +880,11 @@ and the planner never plans through it.
   paper's 4: most likely because our world puts more buildings between far targets (the
   children's AND region must also be reachable by the children and 1.5–29.8 m from both
   stations); we have not measured this against the paper's world, which is not available.
-- **Random child placement (a)** is not clearly worse than (b) here; see section 2: the
-  paper's noise model and its random draws are not given; ours draws valid placements only
-  (20 deg apart) and the short 3 m target distance of Eq. 2 costs baseline.
+- **Random child placement (a)** accumulates more error than (b), as in the paper, because
+  it ignores the angle between the children ({{ratio_random_eq2}}x eq2's median final
+  error); random draws kept 20 deg apart (`random_20deg`) end at {{ratio_random20_eq2}}x,
+  since Eq. 2's 3 m target distance costs baseline (section 2). The paper's noise model and
+  its random draws are not given.
 - **90 deg** is not the optimum with a 1 arcsec / 2 mm total station: children on the line of
   the traverse, far apart (about 160 deg, or 20 deg on one side), fix the heading best,
   which is what `error_aware` finds and why it beats Eq. 2.
