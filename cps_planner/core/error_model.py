@@ -139,10 +139,10 @@ class ErrorModel:
             d = np.hypot(ch[..., 0] - station[:, None, 0], ch[..., 1] - station[:, None, 1])
             valid &= np.all(d > 1e-3, axis=1)
         with np.errstate(all='ignore'):
-            meas0, _, _ = model.observe(parent[:, None, :], ch)
+            meas0 = model.observe_meas(parent[:, None, :], ch)
             state, cov = locate_step(model, state, cov, targets, meas0,
                                      self._variances(model, meas0))
-            meas1, _, _ = model.observe(nxt_p[:, None, :], ch)
+            meas1 = model.observe_meas(nxt_p[:, None, :], ch)
             var1 = self._variances(model, meas1)
             valid &= self._spread_ok(meas1)
             terms = resection_terms(model, state, cov, targets, nxt_p, meas1, var1)

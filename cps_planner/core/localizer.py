@@ -54,13 +54,9 @@ def wrap_angle(a):
 
 
 # -- measurement model (always evaluated in 3D; 2D is a slice of it) ---------------------------
-def observe(parent4, child3, total_station_height_m=1.2, marker_height_m=0.6):
-    """Predicted measurement from parents to children, and its Jacobians.
-
-    parent4 (..., 4) x, y, z, yaw of the parent base [m, rad]; child3 (..., 3) child base
-    [m] (broadcast against parent4). Returns meas (..., 3) range [m], azimuth [rad, wrapped],
-    elevation [rad]; j_parent (..., 3, 4) = d meas / d parent; j_child (..., 3, 3).
-    """
+def _observe_meas(parent4, child3, total_station_height_m, marker_height_m):
+    """`observe`'s measurement alone, and its intermediate terms (dx, dy, dz, rho², rho, r²,
+    r) for the Jacobians."""
     p = np.asarray(parent4, dtype=float)
     c = np.asarray(child3, dtype=float)
     dx = c[..., 0] - p[..., 0]
@@ -71,6 +67,19 @@ def observe(parent4, child3, total_station_height_m=1.2, marker_height_m=0.6):
     r2 = rho2 + dz * dz
     r = np.sqrt(r2)
     meas = np.stack([r, wrap_angle(np.arctan2(dy, dx) - p[..., 3]), np.arctan2(dz, rho)], -1)
+    return meas, (dx, dy, dz, rho2, rho, r2, r)
+
+
+def observe(parent4, child3, total_station_height_m=1.2, marker_height_m=0.6):
+    """Predicted measurement from parents to children, and its Jacobians.
+
+    parent4 (..., 4) x, y, z, yaw of the parent base [m, rad]; child3 (..., 3) child base
+    [m] (broadcast against parent4). Returns meas (..., 3) range [m], azimuth [rad, wrapped],
+    elevation [rad]; j_parent (..., 3, 4) = d meas / d parent; j_child (..., 3, 3).
+    """
+    meas, (dx, dy, dz, rho2, rho, r2, r) = _observe_meas(parent4, child3,
+                                                         total_station_height_m,
+                                                         marker_height_m)
     jd = np.zeros(meas.shape + (3,))
     jd[..., 0, 0], jd[..., 0, 1], jd[..., 0, 2] = dx / r, dy / r, dz / r
     jd[..., 1, 0], jd[..., 1, 1] = -dy / rho2, dx / rho2
@@ -235,6 +244,12 @@ class CpsModel:
         return (meas[..., md], jp[..., md, :][..., self.parent_dims],
                 jc[..., md, :][..., self.child_dims])
 
+    def observe_meas(self, parent, child):
+        """The measurement of `observe` alone (no Jacobians): (..., n_meas)."""
+        h_ts, h_m = self.heights
+        meas, _ = _observe_meas(self.parent4(parent), self.child3(child), h_ts, h_m)
+        return meas[..., self.meas_dims]
+
     def place(self, parent, meas):
         """Model-space place: parent (..., n_parent), meas (..., n_meas) -> child
         (..., n_child), d child / d parent, d child / d meas."""
@@ -247,7 +262,9 @@ class CpsModel:
 
 # -- batched core --------------------------------------------------------------------------------
 def _sym(a):
-    return 0.5 * (a + np.swapaxes(a, -1, -2))
+    out = a + np.swapaxes(a, -1, -2)
+    out *= 0.5              # in place: the same products as 0.5 * (...), without a copy
+    return out
 
 
 def locate_step(model: CpsModel, state, cov, targets, meas, var):
