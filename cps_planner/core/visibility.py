@@ -612,13 +612,21 @@ class AndRegion:
 
     def near(self, row: int, col: int, radius_cells: int) -> np.ndarray:
         """Indices of the region's cells in the square of half-side `radius_cells` around
-        cell (row, col)."""
-        j0, j1, i0, i1 = self.window
-        img = self.index_image
-        a, b = max(0, row - radius_cells - j0), max(0, row + radius_cells + 1 - j0)
-        c, d = max(0, col - radius_cells - i0), max(0, col + radius_cells + 1 - i0)
-        sub = img[a:b, c:d].ravel()
-        return sub[sub >= 0]
+        cell (row, col), in raster order (row, then column; `index_image`'s order), found
+        by comparing the cells' rows and columns (no window-sized image per region)."""
+        r = int(radius_cells)
+        rows, cols = self.rows, self.cols
+        sel = np.flatnonzero((rows >= row - r) & (rows <= row + r) &
+                             (cols >= col - r) & (cols <= col + r))
+        if sel.size < 2:
+            return sel
+        # the lattice cells come in raster order, the included cells after them: sort (the
+        # cells are distinct, so the order is unique)
+        j0, _, i0, i1 = self.window
+        key = (rows[sel] - j0) * (i1 - i0 + 1) + (cols[sel] - i0)
+        if np.all(key[1:] > key[:-1]):
+            return sel
+        return sel[np.argsort(key, kind='stable')]
 
     @cached_property
     def mask(self) -> np.ndarray:
