@@ -84,11 +84,22 @@ class _ErrorAwareSearch:
         self.prior = prior if prior is not None else prior_from(search.p)
         self.calls = 0
         self._fixed_set: set = set()
+        self._known: dict = {}      # placement (bytes of its (K, 2) array) -> cost
 
     def cost(self, children_xy) -> np.ndarray:
+        if children_xy.shape[0] == 1:
+            # one placement already scored in a batch (the refinement's current or chosen
+            # one): the model scores every alternative of a batch on its own (per-alternative
+            # array operations only), so its row is this placement's cost
+            hit = self._known.get(np.ascontiguousarray(children_xy[0]).tobytes())
+            if hit is not None:
+                return np.array([hit])
         self.calls += 1
         return placement_cost(self.model, self.prior, children_xy, self.s.t,
                               self.pr.error_lookahead_m)
+
+    def _remember(self, placement, cost: float):
+        self._known[np.ascontiguousarray(placement).tobytes()] = float(cost)
 
     # -- building blocks ----------------------------------------------------------------------
     def _valid_for(self, k, xy, lab, placed_xy) -> np.ndarray:
@@ -176,6 +187,7 @@ class _ErrorAwareSearch:
         alt = np.repeat(targets[None], c_xy.shape[0] + 1, 0)
         alt[1:, k] = c_xy
         c = self.cost(alt)
+        self._remember(alt[0], c[0])
         order = np.argsort(c[1:])[:8]
         order = order[c[1:][order] < c[0] * (1.0 - 1e-6)]
         if order.size == 0:
@@ -185,6 +197,7 @@ class _ErrorAwareSearch:
         if sees.size == 0:
             return False
         targets[k] = pick[sees[0]]
+        self._remember(alt[1 + order[sees[0]]], c[1 + order[sees[0]]])
         return True
 
     def _complete(self, targets, placed, todo, sxy, s_lab, radius_m):
