@@ -133,16 +133,22 @@ def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells
     if lo.any() or hi.any():
         weight = np.pad(weight, ((lo[1], hi[1]), (lo[0], hi[0])))
     wsum = block_sums(weight, s)
-    w = wsum.shape[1]
     c = cells + lo
-    # per candidate: block counts in (bin, distance) order, their running sums, and per ray
-    # the prefix of its bin no farther than its free range (one binary search per ray)
-    vals = wsum.ravel()[(c[:, 1] * w + c[:, 0])[:, None] + (dj * w + di)[None, :]]
-    cs = np.zeros((k, vals.shape[1] + 1), np.int32)
-    np.cumsum(vals, axis=1, out=cs[:, 1:])
+    # per candidate: block counts in (bin, distance) order, and per ray the sum over the
+    # prefix of its bin no farther than its free range (one binary search per ray, one
+    # segmented sum for all rays, no running sums)
+    w = wsum.shape[1]
+    m = dj.size
+    vals = np.zeros(k * m + 1, np.uint8)          # + 1: a ray's prefix may end the array
+    vals[:-1] = wsum.ravel()[(c[:, 1] * w + c[:, 0])[:, None] + (dj * w + di)[None, :]].ravel()
     q = np.arange(n_rays) * 1024.0 + ranges
     pos = np.searchsorted(key, q.ravel(), side='right').reshape(q.shape)
-    counts = (np.take_along_axis(cs, pos, 1) - cs[:, starts[:-1]]).sum(axis=1).astype(float)
+    first = np.broadcast_to(starts[:-1], pos.shape)
+    base = (np.arange(k) * m)[:, None]
+    seg = np.add.reduceat(vals, np.stack([first + base, pos + base], axis=-1).ravel(),
+                          dtype=np.int64)[0::2].reshape(k, n_rays)
+    seg[pos == first] = 0                  # an empty prefix (reduceat gives one element)
+    counts = seg.sum(axis=1).astype(float)
     return counts, ranges, n_rays
 
 
