@@ -30,6 +30,7 @@ known to a few millimetres radially while the angles are almost exact. No rclpy.
 """
 from __future__ import annotations
 
+from functools import lru_cache
 import math
 import time
 
@@ -74,6 +75,15 @@ def placement_cost(model: ErrorModel, prior, children_xy, target_xy,
     return pred.cost(lookahead_m)
 
 
+@lru_cache(maxsize=64)
+def _pairs(n: int):
+    """`np.triu_indices(n, 1)`, read-only, cached per sample count."""
+    ia, ib = np.triu_indices(n, 1)
+    ia.flags.writeable = False
+    ib.flags.writeable = False
+    return ia, ib
+
+
 class _ErrorAwareSearch:
     """One error-aware placement over the state of a child `_Search` (region, sight, rng)."""
 
@@ -111,8 +121,7 @@ class _ErrorAwareSearch:
         """Put children a_k, b_k on the best pair of samples (with `others_xy` placed);
         False when no pair fits."""
         s = self.s
-        n = sxy.shape[0]
-        ia, ib = np.triu_indices(n, 1)
+        ia, ib = _pairs(sxy.shape[0])
         ok = ia >= 0
         if len(others_xy):
             ok_each = s._clear_of(sxy, others_xy) & s._line_ok(sxy, others_xy)
@@ -120,7 +129,8 @@ class _ErrorAwareSearch:
         d2 = ((sxy[ia] - sxy[ib]) ** 2).sum(-1)
         ok &= d2 >= self.pr.min_separation_m ** 2
         for bearing in (s._bearing, s._bearing_p):     # spread seen from T and from P
-            ba, bb = bearing(sxy[ia]), bearing(sxy[ib])
+            b = bearing(sxy)                               # per sample, then per pair
+            ba, bb = b[ia], b[ib]
             gap = np.abs(ba - bb) % (2 * np.pi)
             gap = np.minimum(gap, 2 * np.pi - gap)
             ok &= np.minimum(gap, np.pi - gap) >= self.pr.min_line_angle_rad
