@@ -57,6 +57,15 @@ class CropBox:
         return (self.i0, self.j0) == (0, 0) and self.shape == tuple(self.source_shape)
 
 
+def select(mask: np.ndarray, *arrays) -> tuple:
+    """`(a[mask] for a in arrays)` along the first axis for a 1-D bool `mask` as long as each
+    array: the True positions found once and gathered (`np.take`), several times faster
+    than boolean indexing of each array when the mask is irregular (tens of thousands of
+    entries)."""
+    idx = np.flatnonzero(mask)
+    return tuple(np.take(a, idx, axis=0) for a in arrays)
+
+
 def unique_ints(a) -> np.ndarray:
     """Sorted unique values of an integer array (flattened): `np.unique(a)` by sorting, which
     numpy 2.4's hash-table default is 10-25x slower than for arrays of 10^4-10^6 values."""

@@ -34,8 +34,8 @@ import weakref
 import numpy as np
 from scipy import ndimage
 
-from cps_planner.core.maps import (dilate_box, MapAnalysis, nonzero2, unique_ints, uv_to_world,
-                                   world_to_uv)
+from cps_planner.core.maps import (dilate_box, MapAnalysis, nonzero2, select, unique_ints,
+                                   uv_to_world, world_to_uv)
 # the planning cores share one error type (defined with the parent planner), re-exported here
 from cps_planner.core.parent import PlanningError
 from cps_planner.core.raycast2d import GridRayCaster, rays_for_range, TWO_PI
@@ -474,7 +474,7 @@ class SightMap:
         rows, cols, labels = lr[rr], lc[cc], lab[rr, cc]
         d = np.hypot(cols + 0.5 - uv[0], rows + 0.5 - uv[1])
         keep = (d >= rmin) & (d <= rc)
-        rows, cols, labels, d = rows[keep], cols[keep], labels[keep], d[keep]
+        rows, cols, labels, d = select(keep, rows, cols, labels, d)
         pts = np.empty((rows.size, 2), np.float32)
         pts[:, 0] = cols
         pts[:, 1] = rows
@@ -482,8 +482,7 @@ class SightMap:
         vis = self.visible_points(xy, max_range_m, pts, d.astype(np.float32))
         if len(self._discs) > 32:
             self._discs.clear()
-        self._discs[key] = out = (rows[vis], cols[vis], labels[vis], pts[vis],
-                                  (rows, cols, labels))
+        self._discs[key] = out = select(vis, rows, cols, labels, pts) + ((rows, cols, labels),)
         return out
 
     def visibility_field(self, xy, max_range_m: float, min_range_m: float = 0.0) -> np.ndarray:
@@ -764,7 +763,7 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
     a0, a1 = np.searchsorted(rows, [j0, j1])
     rows, cols, labels, pts = rows[a0:a1], cols[a0:a1], labels[a0:a1], pts[a0:a1]
     ok = in_range(rows, cols, labels)
-    rows, cols, labels, pts = rows[ok], cols[ok], labels[ok], pts[ok]
+    rows, cols, labels, pts = select(ok, rows, cols, labels, pts)
     any_in_range = rows.size > 0
     if include_xy is not None and st > 1:
         # cells of these points (robots standing there) tested one by one, off the lattice
@@ -796,7 +795,7 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
     t1 = time.perf_counter()
     ok = sight.visible_points(t, params.max_range_m, pts)
     stages['fan_target_ms'] = ms_since(t1)
-    rows, cols, labels = rows[ok], cols[ok], labels[ok]
+    rows, cols, labels = select(ok, rows, cols, labels)
     stages['and_region_ms'] = ms_since(t0)
     reason = '' if rows.size else 'no traversable cell in range is visible from both stations'
     return AndRegion(shape=g.shape, window=win, rows=rows, cols=cols, labels=labels,
