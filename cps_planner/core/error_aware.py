@@ -75,6 +75,19 @@ def placement_cost(model: ErrorModel, prior, children_xy, target_xy,
     return pred.cost(lookahead_m)
 
 
+def placement_cost_indexed(model: ErrorModel, prior, points_xy, index, target_xy,
+                           lookahead_m: float) -> np.ndarray:
+    """`placement_cost(model, prior, points_xy[index], target_xy, lookahead_m)`: the A
+    placements as rows `index` (A, K) of the distinct positions `points_xy` (U, 2), each
+    position's own terms computed once (`ErrorModel.predict_batch_indexed`)."""
+    index = np.asarray(index)
+    if index.shape[0] == 0:
+        return np.zeros(0)
+    pred = model.predict_batch_indexed(prior[0], prior[1], points_xy, index,
+                                       np.asarray(target_xy, dtype=float)[:2])
+    return pred.cost(lookahead_m)
+
+
 @lru_cache(maxsize=64)
 def _pairs(n: int):
     """`np.triu_indices(n, 1)`, read-only, cached per sample count."""
@@ -107,6 +120,12 @@ class _ErrorAwareSearch:
         self.calls += 1
         return placement_cost(self.model, self.prior, children_xy, self.s.t,
                               self.pr.error_lookahead_m)
+
+    def cost_indexed(self, points_xy, index) -> np.ndarray:
+        """`cost(points_xy[index])`, each distinct position's own terms computed once."""
+        self.calls += 1
+        return placement_cost_indexed(self.model, self.prior, points_xy, index, self.s.t,
+                                      self.pr.error_lookahead_m)
 
     def _remember(self, placement, cost: float):
         self._known[np.ascontiguousarray(placement).tobytes()] = float(cost)
@@ -142,9 +161,11 @@ class _ErrorAwareSearch:
         if ia.size == 0:
             return False
         rest = np.asarray(others_xy, dtype=float).reshape(-1, 2)
-        alt = np.concatenate([sxy[ia][:, None], sxy[ib][:, None],
-                              np.broadcast_to(rest[None], (ia.size,) + rest.shape)], 1)
-        c = self.cost(alt)
+        # the placements (sxy[ia], sxy[ib], rest...) as rows of the samples and the rest
+        n = sxy.shape[0]
+        index = np.concatenate([ia[:, None], ib[:, None], np.broadcast_to(
+            np.arange(n, n + rest.shape[0])[None], (ia.size, rest.shape[0]))], 1)
+        c = self.cost_indexed(np.concatenate([sxy, rest]), index)
         m = int(np.argmin(c))
         if not np.isfinite(c[m]):
             return False
@@ -166,9 +187,10 @@ class _ErrorAwareSearch:
         if not ok.any():
             return False
         cand = sxy[ok]
-        alt = np.concatenate([np.broadcast_to(others[None], (cand.shape[0],) + others.shape),
-                              cand[:, None]], 1)
-        c = self.cost(alt)
+        r = others.shape[0]             # placements (others..., cand[j]) as rows of both
+        index = np.concatenate([np.broadcast_to(np.arange(r)[None], (cand.shape[0], r)),
+                                np.arange(r, r + cand.shape[0])[:, None]], 1)
+        c = self.cost_indexed(np.concatenate([others, cand]), index)
         m = int(np.argmin(c))
         if not np.isfinite(c[m]):
             return False
@@ -194,10 +216,12 @@ class _ErrorAwareSearch:
         c_xy = c_xy[ok]
         if c_xy.shape[0] == 0:
             return False
-        alt = np.repeat(targets[None], c_xy.shape[0] + 1, 0)
-        alt[1:, k] = c_xy
-        c = self.cost(alt)
-        self._remember(alt[0], c[0])
+        # placements: the current one, then child k on each candidate (rows of both)
+        n = targets.shape[0]
+        index = np.repeat(np.arange(n)[None], c_xy.shape[0] + 1, 0)
+        index[1:, k] = np.arange(n, n + c_xy.shape[0])
+        c = self.cost_indexed(np.concatenate([targets, c_xy]), index)
+        self._remember(targets, c[0])
         order = np.argsort(c[1:])[:8]
         order = order[c[1:][order] < c[0] * (1.0 - 1e-6)]
         if order.size == 0:
@@ -207,7 +231,7 @@ class _ErrorAwareSearch:
         if sees.size == 0:
             return False
         targets[k] = pick[sees[0]]
-        self._remember(alt[1 + order[sees[0]]], c[1 + order[sees[0]]])
+        self._remember(targets, c[1 + order[sees[0]]])
         return True
 
     def _complete(self, targets, placed, todo, sxy, s_lab, radius_m):

@@ -19,8 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cps_planner.core.localizer import (check_spread, CpsModel, LocalizationError, locate_step,
-                                        resection_terms, resection_update)
+from cps_planner.core.localizer import (check_spread, CpsModel, LocalizationError, locate_parts,
+                                        locate_step, resection_terms, resection_update)
 from cps_planner.core.measurement import TotalStationSpec
 
 
@@ -150,6 +150,47 @@ class ErrorModel:
         valid &= np.all(np.isfinite(cov), axis=(1, 2))
         return cov, valid, meas1
 
+    def _step_indexed(self, model, parent, parent_cov, points, index, nxt):
+        """`_step` of A alternatives whose children are the rows `index` (A, K) of the
+        distinct positions `points` (U, 3), all from one parent pose and to one next station
+        `nxt` (3,) (parent (A, n_parent) equal rows): each child's own terms (its
+        measurements, location, their Jacobians and noise) once per distinct position, then
+        gathered; the same numbers as `_step` on `points[index]` (every array operation there
+        is per alternative and per child, except the covariance algebra, done as there)."""
+        n_alt, k = index.shape
+        state = np.full((n_alt, model.n_state), np.nan)
+        state[:, :model.n_parent] = parent
+        cov = np.zeros((n_alt, model.n_state, model.n_state))
+        cov[:, :model.n_parent, :model.n_parent] = parent_cov
+        targets = np.arange(k)
+        nxt_p = _pose_from(model, np.broadcast_to(nxt, (n_alt, 3)), parent)
+        p1, n1 = parent[:1], nxt_p[:1]                 # (1, n_parent): the shared poses
+        ch = points[None][..., model.child_dims]       # (1, U, n_child)
+        ok_u = np.ones(points.shape[0], dtype=bool)
+        for station in (p1, n1):
+            d = np.hypot(ch[..., 0] - station[:, None, 0], ch[..., 1] - station[:, None, 1])
+            ok_u &= d[0] > 1e-3
+        valid = np.all(ok_u[index], axis=1)
+
+        def each(a):                                   # (1, U, ...) -> (A, K, ...)
+            return a[0][index]
+
+        with np.errstate(all='ignore'):
+            meas0 = model.observe_meas(p1[:, None, :], ch)
+            placed = locate_parts(model, p1[:, None, :], meas0, self._variances(model, meas0))
+            meas1 = model.observe_meas(n1[:, None, :], ch)
+            var1 = self._variances(model, meas1)
+            observed = model.observe(n1[:, None, :], placed[0])
+            state, cov = locate_step(model, state, cov, targets, None, None,
+                                     placed=tuple(each(a) for a in placed))
+            meas1, var1 = each(meas1), each(var1)
+            valid &= self._spread_ok(meas1)
+            terms = resection_terms(model, state, cov, targets, nxt_p, meas1, var1,
+                                    observed=tuple(each(a) for a in observed))
+            _, cov, _ = resection_update(model, state, cov, terms, nxt_p, var1)
+        valid &= np.all(np.isfinite(cov), axis=(1, 2))
+        return cov, valid
+
     def _spread_ok(self, meas):
         """(A,) True where the directions from the resecting station to the children are not
         all on one line through it (`check_spread` of the localizer, per alternative)."""
@@ -238,6 +279,35 @@ class ErrorModel:
             valid &= ok
             pcov = jcov[:, :model.n_parent, :model.n_parent]
             parent = _pose_from(model, nx[:, s], parent)
+        return self._batch_result(model, pcov, valid)
+
+    def predict_batch_indexed(self, parent_pose, parent_cov, points, index,
+                              next_parent) -> BatchPrediction:
+        """`predict_batch(parent_pose, parent_cov, points[index], next_parent)` for one
+        step from one parent pose (4,) to one next station (d,) of A alternatives given as
+        rows `index` (A, K) of the distinct child positions `points` (U, d): the same
+        numbers, each child's own terms computed once per distinct position (all pairs of
+        U samples: U instead of 2 A)."""
+        pts = self._xyz(points, 'points', 1)
+        nx = self._xyz(next_parent, 'next_parent', 0)
+        index = np.asarray(index)
+        if index.ndim != 2 or index.dtype.kind not in 'iu' or (index.size and (
+                index.min() < 0 or index.max() >= pts.shape[0])):
+            raise ErrorModelError(f'index: shape {index.shape}, expected (A, K) rows of points')
+        n_alt, k = index.shape
+        if k < 2:
+            raise ErrorModelError(f'children: {k} per step, need >= 2')
+        if np.ndim(parent_pose) != 1:
+            raise ErrorModelError('parent_pose: one pose (4,) for every alternative')
+        model = self._model(k)
+        parent, pcov = self._parent_state(model, parent_pose, parent_cov, n_alt)
+        if n_alt == 0:
+            return self._batch_result(model, pcov, np.ones(0, dtype=bool))
+        jcov, valid = self._step_indexed(model, parent, pcov, pts, index, nx)
+        return self._batch_result(model, jcov[:, :model.n_parent, :model.n_parent], valid)
+
+    @staticmethod
+    def _batch_result(model, pcov, valid) -> BatchPrediction:
         yi = model.yaw_index
         drms = np.sqrt(np.maximum(pcov[:, 0, 0] + pcov[:, 1, 1], 0.0))
         syaw = np.sqrt(np.maximum(pcov[:, yi, yi], 0.0))

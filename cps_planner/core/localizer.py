@@ -267,18 +267,31 @@ def _sym(a):
     return out
 
 
-def locate_step(model: CpsModel, state, cov, targets, meas, var):
+def locate_parts(model: CpsModel, parent, meas, var):
+    """The per-child part of `locate_step`: parent (B, 1, n_parent) (or (B, M, n_parent)),
+    meas, var (B, M, n_meas) -> (children (B, M, n_child), d child / d parent
+    (B, M, n_child, n_parent), their measurement noise Q blocks (B, M, n_child, n_child))."""
+    child, jp, jm = model.place(parent, meas)                       # (B, M, nc, ...)
+    blocks = np.einsum('bmij,bmj,bmkj->bmik', jm, var, jm)          # (B, M, nc, nc)
+    return child, jp, blocks
+
+
+def locate_step(model: CpsModel, state, cov, targets, meas, var, placed=None):
     """Children located from the standing parent, batched.
 
     state (B, n), cov (B, n, n); targets (M,) distinct child indices; meas, var (B, M,
     n_meas) model-space measurements and variances. Returns the new (state, cov): the
     measured children replaced by f(parent, meas), covariance by linearised propagation
-    (cov' = F cov F^T + Q).
+    (cov' = F cov F^T + Q). placed: `locate_parts` of these measurements when already
+    computed (then meas and var are not used), e.g. once per distinct child of many
+    alternatives and gathered.
     """
     targets = np.asarray(targets, dtype=int)
     b, n = state.shape
     ps = model.parent_slice()
-    child, jp, jm = model.place(state[:, None, ps], meas)          # (B, M, nc, ...)
+    if placed is None:
+        placed = locate_parts(model, state[:, None, ps], meas, var)
+    child, jp, blocks = placed
     rows = model.children_index(targets)
     mc = rows.size
     new_state = state.copy()
@@ -287,7 +300,6 @@ def locate_step(model: CpsModel, state, cov, targets, meas, var):
     f[:, rows, :] = 0.0
     f[:, rows[:, None], np.arange(model.n_parent)[None, :]] = jp.reshape(b, mc, model.n_parent)
     q = np.zeros((b, n, n))
-    blocks = np.einsum('bmij,bmj,bmkj->bmik', jm, var, jm)          # (B, M, nc, nc)
     nc = model.n_child
     for j in range(targets.size):
         idx = rows[j * nc:(j + 1) * nc]
@@ -309,15 +321,19 @@ class ResectionTerms:
     normal: np.ndarray          # (B, n_parent, n_parent) H^T W H
 
 
-def resection_terms(model: CpsModel, state, cov, targets, parent, meas, var) -> ResectionTerms:
+def resection_terms(model: CpsModel, state, cov, targets, parent, meas, var,
+                    observed=None) -> ResectionTerms:
     """Gauss-Newton terms for the resection at `parent` (B, n_parent); targets (M,) may
-    repeat (the repeated child's uncertainty is then fully correlated, as it should be)."""
+    repeat (the repeated child's uncertainty is then fully correlated, as it should be).
+    observed: `model.observe(parent, children)` of the state's children when already
+    computed ((B, M, ...) each)."""
     targets = np.asarray(targets, dtype=int)
     b, n = state.shape
     m, nm, nc = targets.size, model.n_meas, model.n_child
     cols = model.children_index(targets)                            # (M * nc,)
-    child = state[:, cols].reshape(b, m, nc)
-    pred, hp, gc = model.observe(parent[:, None, :], child)
+    if observed is None:
+        observed = model.observe(parent[:, None, :], state[:, cols].reshape(b, m, nc))
+    pred, hp, gc = observed
     v = np.asarray(meas, dtype=float) - pred
     v[..., 1] = wrap_angle(v[..., 1])
     h = hp.reshape(b, m * nm, model.n_parent)
