@@ -133,6 +133,26 @@ def test_predict_batch_multi_step_equals_chained_predict():
                                rtol=1e-9, atol=1e-18)
 
 
+@pytest.mark.parametrize('mode', ['2d', '3d'])
+def test_predict_batch_indexed_equals_predict_batch_exactly(mode):
+    """Placements given as rows of distinct positions: the same numbers, bit for bit."""
+    rng = np.random.default_rng(4)
+    em = ErrorModel(mode=mode)
+    pts = rng.uniform(-15, 15, (40, 2))
+    pts[3] = pts[7]                             # repeated positions are fine
+    target = np.array([2.0, -1.0])
+    for k, cov in ((2, np.zeros((4, 4))), (3, np.diag([1e-6, 2e-6, 1e-6, 1e-9]))):
+        idx = np.stack([rng.choice(40, k, replace=False) for _ in range(150)])
+        a = em.predict_batch([1.0, 0.5, 0.0, 0.2], cov, pts[idx],
+                             np.broadcast_to(target, (150, 2)))
+        b = em.predict_batch_indexed([1.0, 0.5, 0.0, 0.2], cov, pts, idx, target)
+        for x, y in ((a.parent_cov, b.parent_cov), (a.drms_m, b.drms_m),
+                     (a.sigma_yaw_rad, b.sigma_yaw_rad), (a.valid, b.valid)):
+            assert np.array_equal(x, y)
+    with pytest.raises(ErrorModelError, match='index'):
+        em.predict_batch_indexed([0, 0, 0, 0], np.zeros((4, 4)), pts, [[0, 40]], target)
+
+
 def test_scores_prefer_right_angle_over_narrow_pair():
     """The error-aware child choice: at D = 10 m, 90 deg apart beats 20 deg apart."""
     em = ErrorModel(mode='2d')
