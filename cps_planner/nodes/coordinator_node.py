@@ -448,8 +448,8 @@ class CoordinatorNode(Node):
         self.phase = 'running'
         self.deadline = None
         t = stations[-1]
-        self.log(f'plan: {len(steps)} step(s) to target ({t[0]:.2f}, {t[1]:.2f}), gain '
-                 f'{st.get("gain", "?")} cells' + (' with subgoal retrieval'
+        self.log(f'plan: {len(steps)} step(s) to target ({t[0]:.2f}, {t[1]:.2f}), candidate '
+                 f'rank {st.get("rank", "?")}' + (' with subgoal retrieval'
                                                    if len(steps) > 1 else ''))
         self.publish_state()
 
