@@ -783,10 +783,10 @@ known positions, whose error is mostly the 2 mm range noise, so the heading erro
 D_t = 3 m from the new station (short baselines: the error model's cost at 3 m is 2–4 times
 the cost at 10 m, figure below), while a uniform draw over an AND region that reaches up to
 30 m rarely puts both children that close; once the near-collinear draws are excluded,
-what random placement loses on angles it partly wins back on baselines. `distance_only` (condition (d), D_t = 3 m and no
-angle term) is the worst
-({{child_distance_only.sigma}} mm predicted), as in the paper; `angle_only` (condition (c))
-is close to `eq2`.
+what random placement loses on angles it partly wins back on baselines. `distance_only`
+(condition (d), D_t = 3 m and a small angle term) predicts {{child_distance_only.sigma}} mm,
+the worst after `random`: the paper's two worst conditions are (a) and (d) too;
+`angle_only` (condition (c)) is close to `eq2`.
 
 ### Is 90 deg the optimum?
 
@@ -833,10 +833,12 @@ different subgoal walks).
 
 ![maps]({{fig_maps}})
 
-Indoor maps (`rmf_clinic`, `willow_office`) end in failures with both strategies: narrow
-doors and corridors make robots touch walls that the map places a cell off, children lose
-sight of the station, or no station along a path has a valid AND region (the table below
-lists each campaign and its last failure). Where a campaign failed, its *scans to 0.99* is
+The campaigns that do not finish are on the indoor maps (`rmf_clinic`, `willow_office`):
+narrow doors and corridors make robots touch walls that the map places a cell off, or
+children lose sight of the station (the table below lists each campaign and its last
+failure). A campaign whose remaining targets cannot be reached with the CPS constraints,
+every robot located, ends as *finished* with that reason: the planner is deterministic, so
+asking again would give the same answer. Where a campaign failed, its *scans to 0.99* is
 missing (the "reached 0.99" columns count the campaigns that got there) and the medians
 are over the others. A campaign marked *capped* would have hit the bench's guard of
 {{max_scans}} scans. Earlier versions did, choosing the same target again and again because
@@ -853,12 +855,18 @@ the others failed (5 retries in a row, listed below) or hit the {{max_scans}}-sc
 
 {{table_maps_default}}
 
-`willow_office` cannot reach coverage 0.99 with a 0.3 m robot on a scanned map: 8 % of its
-truly reachable free space (the coverage denominator) lies behind passages that a 0.30 m
-robot fits through but a 0.35 m one does not (reachable area at 0.35 m: 0.918 of that at
-0.30 m; `rmf_clinic` 0.998, the other maps >= 0.998). A scanned wall one 0.1 m cell thicker
-than the truth, from range noise or a few cm of pose error, closes such a door in the map,
-and the planner never plans through it.
+`willow_office` does not reach coverage 0.99. Its coverage denominator is the free space a
+0.3 m robot can reach in the truth, and 8 % of it lies behind passages that a 0.30 m robot
+fits through but a 0.35 m one does not (reachable area at 0.35 m: 0.918 of that at 0.30 m;
+`rmf_clinic` 0.998, the other maps >= 0.998). On a scanned map such a door is narrower:
+walls land a cell thick. Measured on the final map of `cps-campaign --world willow_office`
+(seed 1, DDS, this version: coverage 0.884), the 6,889 reachable cells never observed form
+88 regions, and all 1,202 cells bordering them are free in the map but none is traversable
+(clearance < 0.3 m): room interiors seen only as a wedge through a door the parent cannot
+stand in, while every candidate with a view into the room lies in the corridor. The mapper
+keeps the doors the team drove through open (traversed space); these are doors it never
+drove through. Campaigns that hit the {{max_scans}}-scan guard on this map were still
+gaining coverage there (a few tenths of a percent per scan), not repeating a target.
 
 ## Campaigns that did not finish ({{n_failed}})
 
