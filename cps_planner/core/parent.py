@@ -25,7 +25,7 @@ Deterministic given `seed`. No rclpy.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import time
 
@@ -278,7 +278,6 @@ class ParentPlanner:
         terms = score_all(cands)
         if terms['target'] is None and fr.k >= p.frontier.k_max and \
                 p.final_k_max > p.frontier.k_max:
-            from dataclasses import replace
             fr = find_frontier(ana, reach, replace(p.frontier, k_max=p.final_k_max),
                                int(seed))
             lap('frontier_final')
