@@ -197,6 +197,39 @@ def test_two_scans_make_one_wall(room, pose_error):
     assert _wall_thickness(bad.model_points()) > bound
 
 
+def test_hit_depth_keeps_faces_on_cell_edges_off_the_free_cells(room):
+    # the grid shifted by 3 cm so that every face lies on a cell edge (as in a world made of
+    # grid cells): 5 mm of range noise then puts about half the returns in the free cell in
+    # front of a face, unless each return marks the cell a little behind it
+    poses = [(4.0, 3.5, LASER_H, 0.3), (8.5, 6.8, LASER_H, -2.1)]
+    scans = [scan(room, q[0], q[1], q[3], n_az=1800, n_el=48, noise_m=0.005, seed=k)
+             for k, q in enumerate(poses)]
+    grids = {}
+    for depth in (0.0, 0.02):
+        p = params(origin_x=0.03, origin_y=0.03, hit_depth_m=depth)
+        m = Mapper(p)
+        for q, sc in zip(poses, scans):
+            m.add_scan(sc, q, 0)
+        grids[depth] = m.grid().data
+    # cell (i, j) spans 0.03 + 0.1 [i, i + 1) x [j, j + 1): interior i 20..99, j 20..59,
+    # pillar i 70..73, j 45..48
+    solid = np.ones((p.height, p.width), bool)
+    solid[20:60, 20:100] = False
+    solid[45:49, 70:74] = True
+    four = ndimage.generate_binary_structure(2, 1)
+    front = ~solid & ndimage.binary_dilation(solid, four)     # free cells touching a face
+    faces = solid & ndimage.binary_dilation(~solid, four)    # solid cells behind a face
+    assert front.sum() == 2 * (80 + 40) - 4 + 16
+    plain, deep = grids[0.0], grids[0.02]
+    assert (plain[front] == 100).mean() > 0.5                 # the walls grow a cell
+    # what is left are the cells around the pillar's corners, which grazing rays pass
+    assert (deep[front] == 100).sum() <= 6
+    assert (deep[front] == 0).mean() > 0.95
+    seen = plain[faces] == 100
+    assert seen.sum() > 150 and (deep[faces][seen] == 100).mean() > 0.98   # (the pillar's
+    # shadow and back hide the rest)
+
+
 def test_points_outside_grid_dropped_and_counted(room_scan):
     pose, pts = room_scan
     p = params(origin_x=1.0, origin_y=0.55, width=50, height=61, voxel_z_max_m=2.0)
@@ -384,6 +417,7 @@ def test_bad_pose_or_stamp_name_field(pose, stamp, field):
     (dict(width=0), 'width'), (dict(resolution=-0.1), 'resolution'),
     (dict(voxel_size_m=float('nan')), 'voxel_size_m'), (dict(z_max_m=0.1), 'z_max_m'),
     (dict(min_hits=0), 'min_hits'), (dict(voxel_z_max_m=-5.0), 'voxel_z_max_m'),
+    (dict(hit_depth_m=-0.02), 'hit_depth_m'), (dict(hit_depth_m=float('inf')), 'hit_depth_m'),
 ])
 def test_bad_params_name_field(kw, field):
     with pytest.raises(MapperError) as e:

@@ -24,7 +24,13 @@ independent of the number of raw points.
 Occupancy grid (geometry fixed at construction, frame `map`, yaw 0). Per cell three counters:
 `hit_points` (points with map z in [z_min_m, z_max_m], all scans), `hit_scans` (scans with at
 least one such point in the cell) and `free_scans` (scans that saw through the cell and put
-no such point in it). Free space uses a polar free-range profile per scan: the scan is binned
+no such point in it). With `hit_depth_m` > 0 an in-band point counts for the cell that holds
+the point moved `hit_depth_m` farther along its horizontal ray: a return lies on a surface and
+the material is behind it, so a face on a cell edge (a world made of grid cells; walls on the
+grid lines of a building) marks the cell behind it, not - by the sign of the range noise - the
+free cell in front, which would narrow every door by a cell on each side. A few cm covers
+several noise sigmas; at a convex corner a grazing ray's point may cross into the free cell
+beyond the corner. Free space uses a polar free-range profile per scan: the scan is binned
 by azimuth (`n_azimuth_bins`, laser frame); each point certifies its horizontal distance
 (ground and in-band points: the whole distance; points above the band: up to where the ray
 leaves the band); a bin's free range is the largest certified distance but no more than its
@@ -110,6 +116,7 @@ class MapperParams:
     out_dir: str | None = None       # raw scans go to out_dir/scans when set
     fsync: bool = False              # fsync each scan file and sidecar before add_scan returns
     traversed_radius_m: float = 0.0  # cells this close to a driven path stay free (0: off)
+    hit_depth_m: float = 0.0         # an in-band return marks the cell this far behind it
 
     def __post_init__(self):
         for name in ('origin_x', 'origin_y', 'voxel_z_min_m', 'voxel_z_max_m', 'z_min_m',
@@ -120,6 +127,8 @@ class MapperParams:
                 raise MapperError(name, getattr(self, name), 'must be > 0')
         if _finite('traversed_radius_m', self.traversed_radius_m) < 0:
             raise MapperError('traversed_radius_m', self.traversed_radius_m, 'must be >= 0')
+        if _finite('hit_depth_m', self.hit_depth_m) < 0:
+            raise MapperError('hit_depth_m', self.hit_depth_m, 'must be >= 0')
         for name, lo in (('width', 1), ('height', 1), ('min_hits', 1), ('n_azimuth_bins', 8)):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
@@ -788,7 +797,21 @@ class Mapper:
         key *= kt(self._nx)
         key += ix
         band = (uz >= self._band_lo) & (uz <= self._band_hi)
-        if self._same_cells:
+        if p.hit_depth_m > 0:
+            # each in-band return marks the cell `hit_depth_m` behind it along its horizontal
+            # ray: the material is behind the surface, so a wall face on a cell boundary
+            # marks the wall's cell and not, by the sign of the range noise, the free one
+            xl, yl = (x, y) if n_in == n else (x[inside], y[inside])
+            xb, yb = xl[band], yl[band]
+            dh = np.hypot(xb, yb)
+            np.maximum(dh, f32(1e-6), out=dh)
+            sc = f32(p.hit_depth_m * iv) / dh
+            r = f32(p.voxel_size_m / p.resolution)
+            bx = (ux[band] + (xb * f32(c) - yb * f32(s)) * sc) * r
+            by = (uy[band] + (xb * f32(s) + yb * f32(c)) * sc) * r
+            ci = np.clip(np.floor(bx), 0, p.width - 1).astype(np.int32)
+            cj = np.clip(np.floor(by), 0, p.height - 1).astype(np.int32)
+        elif self._same_cells:
             ci, cj = ix[band], iy[band]
         else:
             r = f32(p.voxel_size_m / p.resolution)

@@ -61,6 +61,8 @@ PARAMS = [
           (0.1, 1000.0)),
     Param('traversed_radius_m', 0.4, 'cells this close to a path a robot drove to its end '
           'stay free, unless occupied when it drove (0: off), m', (0.0, 10.0)),
+    Param('hit_depth_m', 0.02, 'an in-band return marks the cell this far behind it along '
+          'its ray (a wall face on a cell boundary marks the wall cell), m', (0.0, 1.0)),
     Param('out_dir', '', 'folder for scans/, model.ply and map.yaml (empty: memory only)'),
     Param('model_max_points', 200000, 'points in the /mapper/model preview', (0, 10000000)),
 ]
@@ -76,7 +78,8 @@ class MapperNode(Node):
                           min_hits=p.min_hits, clear_occupied=p.clear_occupied,
                           n_azimuth_bins=p.n_azimuth_bins,
                           free_max_range_m=p.free_max_range_m,
-                          traversed_radius_m=p.traversed_radius_m, out_dir=p.out_dir or None)
+                          traversed_radius_m=p.traversed_radius_m,
+                          hit_depth_m=p.hit_depth_m, out_dir=p.out_dir or None)
         self.out = Path(p.out_dir) if p.out_dir else None
         resumed = self.out is not None and any((self.out / 'scans').glob('scan_*.json'))
         self.core = Mapper.load(self.out, mp) if resumed else Mapper(mp)
