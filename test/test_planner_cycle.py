@@ -127,3 +127,36 @@ def test_deterministic_given_a_seed():
     assert sorted(a.paths) == sorted(b.paths)
     for name in a.paths:
         assert np.array_equal(a.paths[name].xy, b.paths[name].xy)
+
+
+def test_parent_in_a_doorway_gets_out_by_the_last_resort_sight():
+    """A recorded state (willow_office, seed 1, scan 128; the map's 11 m x 16 m around the
+    parent): the parent stands in a door whose jambs the map has narrowed. The 1-cell sight
+    margin leaves it no AND region with any station toward the target even with the children
+    5 deg apart, and the campaign ended there. The last resort (sight lines closer to walls)
+    gets it out, and its first step's children see both stations on the map."""
+    import math
+    from dataclasses import replace
+
+    from cps_planner.core.subgoal import SubgoalPlanner
+    from cps_msgs_py.grid import GridMap
+    from cps_planner.core.visibility import sight_map
+
+    rec = np.load(Path(__file__).parent / 'data' / 'willow_doorway.npz')
+    g = GridMap(data=rec['data'].astype(np.int8), resolution=0.1,
+                origin_x=float(rec['origin'][0]), origin_y=float(rec['origin'][1]))
+    pl = CpsPlanner()
+    ana = pl.analyze(g)
+    p, kids, target = rec['parent'], rec['children'], rec['target']
+    five = SubgoalPlanner(pl.params.subgoal,
+                          replace(pl.params.child, min_line_angle_rad=math.radians(5.0)),
+                          pl.params.visibility)
+    assert pl.params.visibility.sight_margin_cells == 1
+    assert not five.plan(ana, p, target, kids).reachable
+    state, reason, sub, tgt, rank, steps, paths, _ = pl.plan_team(ana, p, kids, target[None])
+    assert state == 'planned', reason
+    assert np.allclose(steps[-1].parent_xy, target) and paths
+    first = steps[0]
+    sight0 = sight_map(ana, replace(pl.params.visibility, sight_margin_cells=0))
+    for st in (first.from_xy, first.parent_xy):
+        assert sight0.line_of_sight(np.repeat(st[None], len(kids), 0), first.children_xy).all()

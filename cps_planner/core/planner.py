@@ -97,9 +97,15 @@ class CpsPlanner:
         self._relaxed: dict = {}
 
     def _subgoal_planners(self):
-        """The subgoal planner, then ones whose children may be less spread in angle."""
+        """The subgoal planner, then ones whose children may be less spread in angle, then
+        (the last resort) one whose robot-to-robot sight lines may pass a wall by less than
+        the sight margin: a parent in a doorway sees the corridor through a gap that the
+        margin narrows, often to nothing, and without it the campaign ends there. The total
+        station's measurement then checks the real line of sight (a missing one is
+        retried)."""
         yield self.subgoal_planner
         base = self.params.child.min_line_angle_rad
+        child = self.params.child
         for deg in (10.0, 5.0):
             if math.radians(deg) < base - 1e-9:
                 key = ('relaxed', deg)
@@ -107,7 +113,15 @@ class CpsPlanner:
                     child = replace(self.params.child, min_line_angle_rad=math.radians(deg))
                     self._relaxed[key] = SubgoalPlanner(self.params.subgoal, child,
                                                         self.params.visibility, self.seed)
+                child = self._relaxed[key].child_planner.params
                 yield self._relaxed[key]
+        if self.params.visibility.sight_margin_cells > 0:
+            key = ('sight', 0)
+            if key not in self._relaxed:
+                vis = replace(self.params.visibility, sight_margin_cells=0)
+                self._relaxed[key] = SubgoalPlanner(self.params.subgoal, child, vis,
+                                                    self.seed)
+            yield self._relaxed[key]
 
     def plan_parent(self, grid: GridMap, parent_xy, scanned_xy=None
                     ) -> tuple[ParentPlan, np.ndarray]:
@@ -152,8 +166,10 @@ class CpsPlanner:
                     chosen = (rank, target)
                     break
                 ang = math.degrees(planner.child_planner.params.min_line_angle_rad)
-                reasons.append((ang, f'candidate {rank} at ({target[0]:.2f}, {target[1]:.2f}) '
-                                     f'(children >= {ang:.0f} deg apart): {sub.reason}'))
+                margin = planner.child_planner.visibility.sight_margin_cells
+                reasons.append(((ang, margin),
+                                f'candidate {rank} at ({target[0]:.2f}, {target[1]:.2f}) '
+                                f'(children >= {ang:.0f} deg apart): {sub.reason}'))
             if chosen is not None:
                 break
         stages['subgoal_ms'] = (time.perf_counter() - t0) * 1e3
@@ -163,8 +179,11 @@ class CpsPlanner:
             first = [r for r in reasons if r[0] == reasons[0][0]] if reasons else []
             why = '; '.join(r[1] for r in first) or 'no eligible candidate'
             if len(reasons) > len(first):
+                (ang, margin), base = reasons[-1][0], reasons[0][0][1]
                 why += (f' (and the same {len(first)} candidate(s) with the children down to '
-                        f'{reasons[-1][0]:.0f} deg apart: none reachable)')
+                        f'{ang:.0f} deg apart' + (f' and sight lines passing walls closer '
+                                                  f'than {base} cell(s)' if margin < base
+                                                  else '') + ': none reachable)')
             return 'unreachable', why, sub, None, None, (), {}, stages
         rank, target = chosen
         t1 = time.perf_counter()
