@@ -153,6 +153,50 @@ def test_predict_batch_indexed_equals_predict_batch_exactly(mode):
         em.predict_batch_indexed([0, 0, 0, 0], np.zeros((4, 4)), pts, [[0, 40]], target)
 
 
+@pytest.mark.parametrize('mode', ['2d', '3d'])
+@pytest.mark.parametrize('prior', ['exact', 'diagonal', 'correlated', 'large'])
+def test_batch_closed_form_equals_localizer_algebra(mode, prior):
+    """predict_batch's closed-form parent block (the children's information plus the prior
+    carried rigidly) against the localizer's full joint-covariance algebra (`_step`), over
+    random geometry and priors up to metres: equal to 1e-9 (relative)."""
+    rng = np.random.default_rng(len(mode) * 10 + len(prior))
+    em = ErrorModel(mode=mode)
+    cov = {'exact': np.zeros((4, 4)), 'diagonal': np.diag([1e-6, 2e-6, 1e-6, 1e-9]),
+           'large': np.diag([1.0, 0.5, 0.2, 1e-3])}.get(prior)
+    if cov is None:
+        a = rng.normal(size=(4, 4)) * 3e-3
+        cov = a @ a.T
+    p0 = np.array([1.0, -2.0, 0.0, 0.7])
+    for k in (2, 3, 4):
+        ch = rng.uniform(-20, 20, (200, k, 2))
+        nxt = rng.uniform(-8, 8, (200, 2))
+        b = em.predict_batch(p0, cov, ch, nxt)
+        model = em._model(k)
+        parent, pcov = em._parent_state(model, p0, cov, 200)
+        jcov, valid, _ = em._step(model, parent, pcov, em._xyz(ch, 'c', 2),
+                                  em._xyz(nxt, 'n', 1))
+        ref = jcov[:, :model.n_parent, :model.n_parent]
+        np.testing.assert_array_equal(b.valid, valid)
+        scale = np.sqrt(np.einsum('aii,ajj->aij', ref, ref))[valid]
+        assert np.abs(b.parent_cov[valid] - ref[valid]).max() <= 1e-9 * scale.max()
+        assert np.all(np.abs(b.parent_cov[valid] - ref[valid]) <= 1e-9 * scale)
+
+
+def test_batch_scores_do_not_depend_on_the_batch():
+    """One alternative scored alone gives its row of a large batch bit for bit (the
+    error-aware search reuses batch scores for single placements)."""
+    rng = np.random.default_rng(2)
+    em = ErrorModel(mode='3d')
+    cov = np.diag([1e-6, 1e-6, 1e-6, 1e-9])
+    ch = rng.uniform(-20, 20, (300, 2, 2))
+    nxt = np.broadcast_to(np.array([3.0, 1.0]), (300, 2))
+    b = em.predict_batch([0.0, 0.0, 0.0, 0.1], cov, ch, nxt)
+    for a in (0, 17, 299):
+        one = em.predict_batch([0.0, 0.0, 0.0, 0.1], cov, ch[a:a + 1], nxt[a:a + 1])
+        assert np.array_equal(one.parent_cov[0], b.parent_cov[a])
+        assert one.cost(10.0)[0] == b.cost(10.0)[a]
+
+
 def test_scores_prefer_right_angle_over_narrow_pair():
     """The error-aware child choice: at D = 10 m, 90 deg apart beats 20 deg apart."""
     em = ErrorModel(mode='2d')

@@ -113,10 +113,8 @@ class _ErrorAwareSearch:
         if children_xy.shape[0] == 1:
             # one placement already scored in a batch (the refinement's current or chosen
             # one): the model scores every alternative of a batch on its own (per-alternative
-            # array operations only), so its row is this placement's cost. (Only a batch
-            # holding an exactly singular resection would differ: it takes the pseudo-
-            # inverse as a whole; the refinement scores placements that keep the separation
-            # and line-angle constraints, whose resections are regular.)
+            # array operations only, the small matrices written out element by element), so
+            # its row is this placement's cost, bit for bit.
             hit = self._known.get(np.ascontiguousarray(children_xy[0]).tobytes())
             if hit is not None:
                 return np.array([hit])

@@ -11,7 +11,10 @@ that geometry.
 Every step re-measures all its children, so the joint covariance after a step depends only on
 the parent's covariance before it; `predict` chains steps through the parent block.
 `predict_batch` scores many alternatives (A leading axis) at once for a planner (a few hundred
-in a few milliseconds). No rclpy.
+in a few milliseconds): it needs the parent block alone, which it computes in closed form
+(the resection's information from each child, plus the prior carried rigidly to the next
+station; the same covariance as the localizer's algebra, see `_resected_parent_cov`). No
+rclpy.
 """
 from __future__ import annotations
 
@@ -150,19 +153,41 @@ class ErrorModel:
         valid &= np.all(np.isfinite(cov), axis=(1, 2))
         return cov, valid, meas1
 
+    def _step_parent(self, model, parent, parent_cov, children, nxt):
+        """The parent block of `_step`'s covariance (and its `valid`), in closed form: each
+        child's own terms (`_child_information`), summed over the children, then
+        `_resected_parent_cov`. parent (A, n_parent), parent_cov (A, np, np), children
+        (A, K, 3), nxt (A, 3) -> ((A, np, np), valid (A,))."""
+        ch = children[..., model.child_dims]
+        nxt_p = _pose_from(model, nxt, parent)
+        valid = np.ones(ch.shape[0], dtype=bool)
+        for station in (parent, nxt_p):
+            d = np.hypot(ch[..., 0] - station[:, None, 0], ch[..., 1] - station[:, None, 1])
+            valid &= np.all(d > 1e-3, axis=1)
+        with np.errstate(all='ignore'):
+            meas0 = model.observe_meas(parent[:, None, :], ch)
+            placed = locate_parts(model, parent[:, None, :], meas0,
+                                  self._variances(model, meas0))
+            meas1 = model.observe_meas(nxt_p[:, None, :], ch)
+            var1 = self._variances(model, meas1)
+            valid &= self._spread_ok(meas1)
+            observed = model.observe(nxt_p[:, None, :], placed[0])
+            info = _child_information(placed, observed, var1)
+            m = _transfer(model, parent, nxt_p)
+            pcov = _resected_parent_cov([info[:, j] for j in range(ch.shape[1])],
+                                        _mm(_mm(m, parent_cov), _t(m)))
+        valid &= np.all(np.isfinite(pcov), axis=(1, 2))
+        return pcov, valid
+
     def _step_indexed(self, model, parent, parent_cov, points, index, nxt):
-        """`_step` of A alternatives whose children are the rows `index` (A, K) of the
+        """`_step_parent` of A alternatives whose children are the rows `index` (A, K) of the
         distinct positions `points` (U, 3), all from one parent pose and to one next station
         `nxt` (3,) (parent (A, n_parent) equal rows): each child's own terms (its
-        measurements, location, their Jacobians and noise) once per distinct position, then
-        gathered; the same numbers as `_step` on `points[index]` (every array operation there
-        is per alternative and per child, except the covariance algebra, done as there)."""
+        measurements, location, their Jacobians, noise and information) once per distinct
+        position, then gathered; the same numbers as `_step_parent` on `points[index]`
+        (every array operation there is per alternative and per child until the sum over
+        the children, done in the same order here)."""
         n_alt, k = index.shape
-        state = np.full((n_alt, model.n_state), np.nan)
-        state[:, :model.n_parent] = parent
-        cov = np.zeros((n_alt, model.n_state, model.n_state))
-        cov[:, :model.n_parent, :model.n_parent] = parent_cov
-        targets = np.arange(k)
         nxt_p = _pose_from(model, np.broadcast_to(nxt, (n_alt, 3)), parent)
         p1, n1 = parent[:1], nxt_p[:1]                 # (1, n_parent): the shared poses
         ch = points[None][..., model.child_dims]       # (1, U, n_child)
@@ -171,25 +196,19 @@ class ErrorModel:
             d = np.hypot(ch[..., 0] - station[:, None, 0], ch[..., 1] - station[:, None, 1])
             ok_u &= d[0] > 1e-3
         valid = np.all(ok_u[index], axis=1)
-
-        def each(a):                                   # (1, U, ...) -> (A, K, ...)
-            return a[0][index]
-
         with np.errstate(all='ignore'):
             meas0 = model.observe_meas(p1[:, None, :], ch)
             placed = locate_parts(model, p1[:, None, :], meas0, self._variances(model, meas0))
             meas1 = model.observe_meas(n1[:, None, :], ch)
             var1 = self._variances(model, meas1)
             observed = model.observe(n1[:, None, :], placed[0])
-            state, cov = locate_step(model, state, cov, targets, None, None,
-                                     placed=tuple(each(a) for a in placed))
-            meas1, var1 = each(meas1), each(var1)
-            valid &= self._spread_ok(meas1)
-            terms = resection_terms(model, state, cov, targets, nxt_p, meas1, var1,
-                                    observed=tuple(each(a) for a in observed))
-            _, cov, _ = resection_update(model, state, cov, terms, nxt_p, var1)
-        valid &= np.all(np.isfinite(cov), axis=(1, 2))
-        return cov, valid
+            info = _child_information(placed, observed, var1)[0]
+            valid &= self._spread_ok(meas1[0][index])
+            m = _transfer(model, p1, n1)
+            pcov = _resected_parent_cov([info[index[:, j]] for j in range(k)],
+                                        _mm(_mm(m, parent_cov[:1]), _t(m)))
+        valid &= np.all(np.isfinite(pcov), axis=(1, 2))
+        return pcov, valid
 
     def _spread_ok(self, meas):
         """(A,) True where the directions from the resecting station to the children are not
@@ -275,9 +294,8 @@ class ErrorModel:
         parent, pcov = self._parent_state(model, parent_pose, parent_cov, n_alt)
         valid = np.ones(n_alt, dtype=bool)
         for s in range(n_steps):
-            jcov, ok, _ = self._step(model, parent, pcov, ch[:, s], nx[:, s])
+            pcov, ok = self._step_parent(model, parent, pcov, ch[:, s], nx[:, s])
             valid &= ok
-            pcov = jcov[:, :model.n_parent, :model.n_parent]
             parent = _pose_from(model, nx[:, s], parent)
         return self._batch_result(model, pcov, valid)
 
@@ -303,8 +321,8 @@ class ErrorModel:
         parent, pcov = self._parent_state(model, parent_pose, parent_cov, n_alt)
         if n_alt == 0:
             return self._batch_result(model, pcov, np.ones(0, dtype=bool))
-        jcov, valid = self._step_indexed(model, parent, pcov, pts, index, nx)
-        return self._batch_result(model, jcov[:, :model.n_parent, :model.n_parent], valid)
+        pcov, valid = self._step_indexed(model, parent, pcov, pts, index, nx)
+        return self._batch_result(model, pcov, valid)
 
     @staticmethod
     def _batch_result(model, pcov, valid) -> BatchPrediction:
@@ -320,3 +338,97 @@ def _pose_from(model: CpsModel, nxt3, parent):
     """Next parent in the model's layout from (A, 3) positions, yaw kept from `parent`."""
     pose4 = np.concatenate([np.broadcast_to(nxt3, parent.shape[:1] + (3,)), parent[:, -1:]], -1)
     return pose4[:, model.parent_dims]
+
+
+# -- the parent block after a step, in closed form ----------------------------------------------
+# The localizer's step (`locate_step`, then `resection_terms` / `resection_update`) gives the
+# parent block of the joint covariance as K r_eff K^T = N^-1, with N = H^T r_eff^-1 H the
+# resection's normal matrix, r_eff = D + U P U^T, D = R + G Q G^T (block diagonal over the
+# children: each child's measurement noise R_k and its location noise Q_k), U = G J_p and P
+# the parent's covariance before the step. Moving the parent pose rigidly moves the children
+# it locates and the next station together and leaves the measurements from there unchanged:
+# U = -H M, M the rigid transfer of a parent pose error to the next station (identity, plus
+# the yaw error times the lever arm). For r_eff = D + H (M P M^T) H^T, N^-1 = (H^T D^-1 H)^-1
+# + M P M^T (the generalised least-squares identity), and H^T D^-1 H = sum over the children
+# of H_k^T D_k^-1 H_k: one (n_parent)^2 term per child, computed once per distinct child
+# position, with no cancellation (two positive semidefinite terms). Rows are whitened by
+# R^-1/2 (D_k = I + ...). The matrices are at most 4 x 4 and written out element by element
+# (`_mm`, `_cholesky`, `_solve_lower`): an alternative's numbers do not depend on the batch it
+# is scored in (a BLAS kernel may take another code path for another layout), which the
+# error-aware search's cache of scored placements relies on.
+def _t(a):
+    return np.swapaxes(a, -1, -2)
+
+
+def _mm(a, b):
+    """a @ b for stacks of small matrices ((..., n, k) @ (..., k, m), broadcast), as k
+    multiply-adds in a fixed order."""
+    out = a[..., :, :1] * b[..., :1, :]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, j:j + 1] * b[..., j:j + 1, :]
+    return out
+
+
+def _cholesky(a):
+    """Lower Cholesky factors of symmetric positive definite (..., n, n) (the lower
+    triangle is read); nan where a matrix is not positive definite."""
+    n = a.shape[-1]
+    low = np.zeros(a.shape)
+    for j in range(n):
+        d = a[..., j, j]
+        for k in range(j):
+            d = d - low[..., j, k] * low[..., j, k]
+        low[..., j, j] = np.sqrt(d)
+        if j + 1 < n:
+            v = a[..., j + 1:, j]
+            for k in range(j):
+                v = v - low[..., j + 1:, k] * low[..., j, k, None]
+            low[..., j + 1:, j] = v / low[..., j, j, None]
+    return low
+
+
+def _solve_lower(low, b):
+    """low^-1 b for lower triangular (..., n, n) and (..., n, m) (forward substitution)."""
+    x = np.zeros(np.broadcast_shapes(low.shape[:-2], b.shape[:-2]) + b.shape[-2:])
+    for i in range(low.shape[-1]):
+        v = b[..., i, :]
+        for k in range(i):
+            v = v - low[..., i, k, None] * x[..., k, :]
+        x[..., i, :] = v / low[..., i, i, None]
+    return x
+
+
+def _child_information(placed, observed, var1):
+    """H_k^T D_k^-1 H_k ((..., n_parent, n_parent), leading axes as the inputs) of each
+    child, from `locate_parts` (`placed`: children, d child / d parent, their noise Q),
+    `observe` from the next station (`observed`: measurements, H = d meas / d parent,
+    G = d meas / d child) and the measurement variances `var1` (R, (..., n_meas))."""
+    _, _, q = placed
+    _, hp, gc = observed
+    w = 1.0 / np.sqrt(var1)[..., :, None]            # whitening: rows scaled by R^-1/2
+    ht, gt = hp * w, gc * w
+    d = _mm(_mm(gt, q), _t(gt))
+    diag = np.arange(d.shape[-1])
+    d[..., diag, diag] += 1.0
+    x = _solve_lower(_cholesky(d), ht)
+    return _mm(_t(x), x)
+
+
+def _transfer(model: CpsModel, parent, nxt_p):
+    """(..., n_parent, n_parent) M: the next station's pose error from a rigid parent pose
+    error (translation as is, the yaw error times the lever arm to the next station)."""
+    n, yi = model.n_parent, model.yaw_index
+    m = np.zeros(np.broadcast_shapes(parent.shape, nxt_p.shape) + (n,))
+    m[..., np.arange(n), np.arange(n)] = 1.0
+    m[..., 0, yi] = -(nxt_p[..., 1] - parent[..., 1])
+    m[..., 1, yi] = nxt_p[..., 0] - parent[..., 0]
+    return m
+
+
+def _resected_parent_cov(information, carried):
+    """(A, n, n) parent covariance after the resection: the inverse of the children's
+    summed `_child_information` terms (a list of (A, n, n), summed in order) plus the
+    carried prior M P M^T ((A, n, n) or broadcastable)."""
+    normal = sum(information[1:], information[0])
+    inv_low = _solve_lower(_cholesky(normal), np.eye(normal.shape[-1]))
+    return _mm(_t(inv_low), inv_low) + carried
