@@ -7,7 +7,7 @@ import pytest
 from scipy import ndimage
 
 from cps_msgs_py.grid import GridMap
-from cps_planner.core.geodesic import auto_factor, geodesic, GeodesicError
+from cps_planner.core.geodesic import _dist, _ring, auto_factor, geodesic, GeodesicError
 from cps_planner.core.maps import analyze, crop_grid, dilate_box, disc_dilation, known_box, \
     MapParams
 import planning_maps as pm
@@ -221,6 +221,43 @@ def test_labelled_blocks_keep_topology(factor):
     lf = fine.at(q[:, 1], q[:, 0])
     lc = coarse.at(q[:, 1], q[:, 0])
     assert np.all(np.abs(lc - lf) <= 0.1 * factor * (2 + lf / 2.0))
+
+
+def _at_per_cell(geo, i, j):
+    """GeodesicField.at written cell by cell (the reference of the vectorised one)."""
+    nodes = geo.node_at(i, j)
+    out = np.full(i.shape, np.inf)
+    sn = int(geo.node_at(int(geo.start_uv[0]), int(geo.start_uv[1]))[0])
+    near_start = set(_ring(geo.graph, sn, geo.rings).tolist())
+    res = geo.resolution_m
+    for k in np.flatnonzero(nodes >= 0):
+        cand = _ring(geo.graph, nodes[k], geo.rings)
+        pu, pv = i[k] + 0.5, j[k] + 0.5
+        seg = _dist(geo.node_uv[cand, 0] - pu, geo.node_uv[cand, 1] - pv, geo.metric)
+        best = float(np.min(geo.dist_m[cand] + seg * res))
+        if nodes[k] in near_start:
+            best = min(best, float(_dist(pu - geo.start_uv[0], pv - geo.start_uv[1],
+                                         geo.metric)) * res)
+        out[k] = best
+    return out
+
+
+@pytest.mark.parametrize('factor', [1, 2, 4])
+@pytest.mark.parametrize('metric', ['octile', 'euclidean'])
+def test_geodesic_at_equals_per_cell_reference(factor, metric):
+    """The vectorised `at` gives the per-cell loop's distances bit for bit (cells on and off
+    the mask, repeated cells, the start's own neighbourhood)."""
+    g = pm.room_with_door()
+    t, s = _trav(g)
+    geo = geodesic(t, s, g.resolution, factor=factor, metric=metric)
+    rng = np.random.default_rng(factor)
+    jj, ii = np.nonzero(t)
+    k = rng.choice(jj.size, 2000)
+    i = np.concatenate([ii[k], rng.integers(-2, t.shape[1] + 2, 300), [s[0]] * 3])
+    j = np.concatenate([jj[k], rng.integers(-2, t.shape[0] + 2, 300), [s[1]] * 3])
+    ref = _at_per_cell(geo, i, j)
+    assert np.array_equal(geo.at(i, j), ref)
+    assert np.isfinite(ref).sum() > 1000
 
 
 def test_auto_factor():

@@ -110,25 +110,30 @@ class GeodesicField:
 
     def at(self, i, j) -> np.ndarray:
         """Travel distance (m) from the start to the centres of fine cells (i, j) (arrays);
-        inf for cells not traversable or not reachable."""
+        inf for cells not traversable or not reachable. Each cell: the least node distance
+        plus straight segment over its node's `rings`-hop neighbourhood (and the straight
+        segment from the start when the start joins that node), all cells at once."""
         i = np.atleast_1d(np.asarray(i, dtype=np.int64))
         j = np.atleast_1d(np.asarray(j, dtype=np.int64))
         nodes = self.node_at(i, j)
         out = np.full(i.shape, np.inf)
         g = self.graph
         sn = int(self.node_at(int(self.start_uv[0]), int(self.start_uv[1]))[0])
-        near_start = set(_ring(g, sn, self.rings).tolist())
+        near_start = _ring(g, sn, self.rings)
         res = self.resolution_m
-        for k in np.flatnonzero(nodes >= 0):
-            n = nodes[k]
-            cand = _ring(g, n, self.rings)
+        q = np.flatnonzero(nodes >= 0)
+        for c in range(0, q.size, 8192):          # bounded (query, node) pair arrays
+            k = q[c:c + 8192]
+            owner, cand = _ring_pairs(g, nodes[k], self.rings)
             pu, pv = i[k] + 0.5, j[k] + 0.5
-            seg = _dist(self.node_uv[cand, 0] - pu, self.node_uv[cand, 1] - pv, self.metric)
-            best = float(np.min(self.dist_m[cand] + seg * res))
-            if n in near_start:  # the start joins these nodes by straight segments too
-                best = min(best, float(_dist(pu - self.start_uv[0], pv - self.start_uv[1],
-                                             self.metric)) * res)
-            out[k] = best
+            seg = _dist(self.node_uv[cand, 0] - pu[owner], self.node_uv[cand, 1] - pv[owner],
+                        self.metric)
+            best = np.full(k.size, np.inf)
+            np.minimum.at(best, owner, self.dist_m[cand] + seg * res)
+            # the start joins the nodes of its own neighbourhood by straight segments too
+            joined = np.isin(nodes[k], near_start)
+            direct = _dist(pu - self.start_uv[0], pv - self.start_uv[1], self.metric) * res
+            out[k] = np.where(joined, np.minimum(best, direct), best)
         return out
 
     def layer(self) -> np.ndarray:
@@ -153,6 +158,23 @@ def _ring(g: sparse.csr_matrix, node: int, rings: int) -> np.ndarray:
         nxt = [g.indices[g.indptr[k]:g.indptr[k + 1]] for k in out]
         out = unique_ints(np.concatenate([out, *nxt]))
     return out
+
+
+def _ring_pairs(g: sparse.csr_matrix, nodes: np.ndarray, rings: int):
+    """(owner, node) pairs: for each of `nodes` (K,) (owner = its index), the nodes of its
+    `_ring` (itself and those within `rings` graph hops), each pair once."""
+    n = g.shape[0]
+    owner = np.arange(nodes.size, dtype=np.int64)
+    cur = np.asarray(nodes, dtype=np.int64)
+    for _ in range(rings):
+        start = g.indptr[cur].astype(np.int64)
+        cnt = g.indptr[cur + 1] - start
+        first = np.cumsum(cnt) - cnt
+        pos = np.repeat(start - first, cnt) + np.arange(int(cnt.sum()))
+        key = unique_ints(np.concatenate([owner * n + cur,
+                                          np.repeat(owner, cnt) * n + g.indices[pos]]))
+        owner, cur = key // n, key % n
+    return owner, cur
 
 
 def _simple_blocks(t: np.ndarray, f: int):
