@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cps_planner.core.localizer import (check_spread, CpsModel, LocalizationError, locate_parts,
-                                        locate_step, resection_terms, resection_update)
+from cps_planner.core.localizer import (check_spread, CpsModel, LocalizationError, locate_step,
+                                        resection_terms, resection_update)
 from cps_planner.core.measurement import TotalStationSpec
 
 
@@ -166,13 +166,11 @@ class ErrorModel:
             valid &= np.all(d > 1e-3, axis=1)
         with np.errstate(all='ignore'):
             meas0 = model.observe_meas(parent[:, None, :], ch)
-            placed = locate_parts(model, parent[:, None, :], meas0,
-                                  self._variances(model, meas0))
             meas1 = model.observe_meas(nxt_p[:, None, :], ch)
-            var1 = self._variances(model, meas1)
             valid &= self._spread_ok(meas1)
-            observed = model.observe(nxt_p[:, None, :], placed[0])
-            info = _child_information(placed, observed, var1)
+            info = _child_information(model, ch, parent[:, None, :], meas0,
+                                      self._variances(model, meas0), nxt_p[:, None, :],
+                                      meas1, self._variances(model, meas1))
             m = _transfer(model, parent, nxt_p)
             pcov = _resected_parent_cov([info[:, j] for j in range(ch.shape[1])],
                                         _mm(_mm(m, parent_cov), _t(m)))
@@ -198,11 +196,10 @@ class ErrorModel:
         valid = np.all(ok_u[index], axis=1)
         with np.errstate(all='ignore'):
             meas0 = model.observe_meas(p1[:, None, :], ch)
-            placed = locate_parts(model, p1[:, None, :], meas0, self._variances(model, meas0))
             meas1 = model.observe_meas(n1[:, None, :], ch)
-            var1 = self._variances(model, meas1)
-            observed = model.observe(n1[:, None, :], placed[0])
-            info = _child_information(placed, observed, var1)[0]
+            info = _child_information(model, ch, p1[:, None, :], meas0,
+                                      self._variances(model, meas0), n1[:, None, :], meas1,
+                                      self._variances(model, meas1))[0]
             valid &= self._spread_ok(meas1[0][index])
             m = _transfer(model, p1, n1)
             pcov = _resected_parent_cov([info[index[:, j]] for j in range(k)],
@@ -344,18 +341,22 @@ def _pose_from(model: CpsModel, nxt3, parent):
 # The localizer's step (`locate_step`, then `resection_terms` / `resection_update`) gives the
 # parent block of the joint covariance as K r_eff K^T = N^-1, with N = H^T r_eff^-1 H the
 # resection's normal matrix, r_eff = D + U P U^T, D = R + G Q G^T (block diagonal over the
-# children: each child's measurement noise R_k and its location noise Q_k), U = G J_p and P
-# the parent's covariance before the step. Moving the parent pose rigidly moves the children
-# it locates and the next station together and leaves the measurements from there unchanged:
-# U = -H M, M the rigid transfer of a parent pose error to the next station (identity, plus
-# the yaw error times the lever arm). For r_eff = D + H (M P M^T) H^T, N^-1 = (H^T D^-1 H)^-1
-# + M P M^T (the generalised least-squares identity), and H^T D^-1 H = sum over the children
-# of H_k^T D_k^-1 H_k: one (n_parent)^2 term per child, computed once per distinct child
-# position, with no cancellation (two positive semidefinite terms). Rows are whitened by
-# R^-1/2 (D_k = I + ...). The matrices are at most 4 x 4 and written out element by element
-# (`_mm`, `_cholesky`, `_solve_lower`): an alternative's numbers do not depend on the batch it
-# is scored in (a BLAS kernel may take another code path for another layout), which the
-# error-aware search's cache of scored placements relies on.
+# children: each child's measurement noise R_k from the next station and its location noise
+# Q_k from the current one), U = G J_p and P the parent's covariance before the step. Moving
+# the parent pose rigidly moves the children it locates and the next station together and
+# leaves the measurements from there unchanged: U = -H M, M the rigid transfer of a parent pose
+# error to the next station (identity, plus the yaw error times the lever arm). For
+# r_eff = D + H (M P M^T) H^T, N^-1 = (H^T D^-1 H)^-1 + M P M^T (the generalised
+# least-squares identity): two positive semidefinite terms, no cancellation. H^T D^-1 H is a
+# sum over the children; with H_k = -G_k L_k (L_k = [I | l_k], l_k the lever arm of a yaw
+# error at the child) each term is L_k^T S_k^-1 L_k, S_k = G_k^-1 R_k G_k^-T + Q_k the
+# child's position covariance (its location from the current station plus the next
+# station's measurement of it, G_k^-1 being that station's placement Jacobian): one
+# (n_parent)^2 term per child, computed once per distinct child position. The matrices are at
+# most 4 x 4 and written out element by element (`_mm`, `_sym_inverse`, `_cholesky`,
+# `_solve_lower`): an alternative's numbers do not depend on the batch it is scored in (a
+# BLAS kernel may take another code path for another layout), which the error-aware search's
+# cache of scored placements relies on.
 def _t(a):
     return np.swapaxes(a, -1, -2)
 
@@ -366,6 +367,29 @@ def _mm(a, b):
     out = a[..., :, :1] * b[..., :1, :]
     for j in range(1, a.shape[-1]):
         out = out + a[..., :, j:j + 1] * b[..., j:j + 1, :]
+    return out
+
+
+def _sym_inverse(a):
+    """Inverses of symmetric (..., n, n), n = 2 or 3, from their cofactors (inf or nan
+    where singular)."""
+    n = a.shape[-1]
+    out = np.empty(a.shape)
+    if n == 2:
+        p, q, r = a[..., 0, 0], a[..., 0, 1], a[..., 1, 1]
+        det = p * r - q * q
+        out[..., 0, 0], out[..., 1, 1] = r / det, p / det
+        out[..., 0, 1] = out[..., 1, 0] = -q / det
+        return out
+    p, q, r = a[..., 0, 0], a[..., 0, 1], a[..., 0, 2]
+    s, t, u = a[..., 1, 1], a[..., 1, 2], a[..., 2, 2]
+    c00, c01, c02 = s * u - t * t, r * t - q * u, q * t - r * s
+    det = p * c00 + q * c01 + r * c02
+    out[..., 0, 0], out[..., 1, 1], out[..., 2, 2] = \
+        c00 / det, (p * u - r * r) / det, (p * s - q * q) / det
+    out[..., 0, 1] = out[..., 1, 0] = c01 / det
+    out[..., 0, 2] = out[..., 2, 0] = c02 / det
+    out[..., 1, 2] = out[..., 2, 1] = (q * r - p * t) / det
     return out
 
 
@@ -398,20 +422,25 @@ def _solve_lower(low, b):
     return x
 
 
-def _child_information(placed, observed, var1):
-    """H_k^T D_k^-1 H_k ((..., n_parent, n_parent), leading axes as the inputs) of each
-    child, from `locate_parts` (`placed`: children, d child / d parent, their noise Q),
-    `observe` from the next station (`observed`: measurements, H = d meas / d parent,
-    G = d meas / d child) and the measurement variances `var1` (R, (..., n_meas))."""
-    _, _, q = placed
-    _, hp, gc = observed
-    w = 1.0 / np.sqrt(var1)[..., :, None]            # whitening: rows scaled by R^-1/2
-    ht, gt = hp * w, gc * w
-    d = _mm(_mm(gt, q), _t(gt))
-    diag = np.arange(d.shape[-1])
-    d[..., diag, diag] += 1.0
-    x = _solve_lower(_cholesky(d), ht)
-    return _mm(_t(x), x)
+def _child_information(model: CpsModel, child, station0, meas0, var0, station1, meas1, var1):
+    """L^T S^-1 L ((..., n_parent, n_parent), leading axes as the inputs) of each child at
+    `child` (..., n_child): S its position covariance from the placement Jacobians at the
+    current station `station0` (measurements `meas0`, variances `var0`) and the next one
+    `station1` (`meas1`, `var1`), L = [I | lever arm of a yaw error at the next station]."""
+    j0 = model.place(station0, meas0)[2]             # d child / d meas (..., nc, nm)
+    j1 = model.place(station1, meas1)[2]
+    inv = _sym_inverse(_mm(j0 * var0[..., None, :], _t(j0)) +
+                       _mm(j1 * var1[..., None, :], _t(j1)))
+    nc, yi = model.n_child, model.yaw_index
+    lever = np.zeros(inv.shape[:-1])
+    lever[..., 0] = station1[..., 1] - child[..., 1]
+    lever[..., 1] = child[..., 0] - station1[..., 0]
+    arm = (inv * lever[..., None, :]).sum(-1)       # S^-1 l
+    out = np.empty(inv.shape[:-2] + (nc + 1, nc + 1))
+    out[..., :nc, :nc] = inv
+    out[..., :nc, yi] = out[..., yi, :nc] = arm
+    out[..., yi, yi] = (lever * arm).sum(-1)
+    return out
 
 
 def _transfer(model: CpsModel, parent, nxt_p):
