@@ -249,3 +249,26 @@ def test_strided_region_is_the_full_region_on_the_lattice_plus_included_cells():
     lattice[j, i] = True
     assert np.array_equal(reg.mask, lattice) and reg.count == lattice.sum()
     assert 0.2 * full.count < reg.count < 0.3 * full.count
+
+
+def test_visible_points_equal_the_two_ray_rule(room_analysis):
+    """`visible_points` (one bracket range per ray step) gives the two-ray test it replaces
+    (within the free range of both rays bracketing the bearing) bit for bit, for float32
+    and float64 distances, from origins in the room and in the door."""
+    a = room_analysis
+    sight = sight_map(a, VisibilityParams(max_range_m=12.0))
+    rng = np.random.default_rng(3)
+    h, w = a.free.shape
+    pts = rng.uniform([0, 0], [w, h], (20000, 2)).astype(np.float32)
+    pts[:50] = pts[:50].round()                  # points on lattice lines and corners
+    for xy in ([7.0, 10.0], [12.1, 10.0], [20.0, 12.5]):
+        o = sight.xy_to_uv(xy)[0]
+        r = sight.fan(xy, 12.0)
+        n = r.size
+        du, dv = pts[:, 0] - np.float32(o[0]), pts[:, 1] - np.float32(o[1])
+        ang = np.arctan2(dv, du) * np.float32(n / (2 * np.pi))
+        lo = np.floor(ang).astype(np.int64)
+        for d in (np.hypot(du, dv), np.hypot(du.astype(float), dv.astype(float))):
+            ref = (d <= r[lo]) & (d <= r[lo + 1])
+            assert np.array_equal(sight.visible_points(xy, 12.0, pts, d), ref)
+            assert 0 < ref.sum() < ref.size

@@ -366,6 +366,7 @@ class SightMap:
         self.offset_uv = np.array([self.window[2], self.window[0]], dtype=float)
         self._caster = None
         self._fans: dict = {}
+        self._brackets: dict = {}
         self._discs: dict = {}
         self.build_ms = 0.0
 
@@ -418,6 +419,22 @@ class SightMap:
             self._fans[key] = r
         return r
 
+    def bracket_ranges(self, xy, max_range_m: float) -> np.ndarray:
+        """(n,) float32: min(fan[r], fan[r + 1]) (ray n = ray 0) of `fan(xy, max_range_m)`,
+        the free range of the pair of rays bracketing bearings in [r, r + 1) ray steps. The
+        fan's ranges are Open3D's float32 hits (capped at a float32 range, or 0), so float32
+        holds them exactly. Cached per origin."""
+        uv = self.xy_to_uv(xy)[0]
+        key = (round(float(uv[0]), 6), round(float(uv[1]), 6), float(max_range_m))
+        b = self._brackets.get(key)
+        if b is None:
+            r = self.fan(xy, max_range_m)
+            b = np.minimum(r, np.roll(r, -1)).astype(np.float32)
+            if len(self._brackets) > 256:
+                self._brackets.clear()
+            self._brackets[key] = b
+        return b
+
     def visible_points(self, xy, max_range_m: float, pts_uv: np.ndarray,
                        dist_cells: np.ndarray | None = None) -> np.ndarray:
         """(K,) bool: the full-grid points `pts_uv` (K, 2) lie within the free range of both
@@ -425,8 +442,8 @@ class SightMap:
         Conservative next to corners; a corner poking between two rays (< ray spacing) can
         still slip through, so positions that matter get an exact `line_of_sight` check."""
         o = self.xy_to_uv(xy)[0]
-        r = self.fan(xy, max_range_m)
-        n = r.shape[0]
+        b = self.bracket_ranges(xy, max_range_m)
+        n = b.shape[0]
         pts_uv = np.asarray(pts_uv, dtype=np.float32)
         du = pts_uv[:, 0] - np.float32(o[0])
         dv = pts_uv[:, 1] - np.float32(o[1])
@@ -434,11 +451,11 @@ class SightMap:
             dist_cells = np.hypot(du, dv)
         ang = np.arctan2(dv, du)
         ang *= np.float32(n / TWO_PI)
-        lo = np.floor(ang).astype(np.int64)
-        # conservative: within the free range of both rays bracketing the point's bearing.
-        # lo lies in [-n/2, n/2] (n >= 16), so negative indexing wraps as `lo % n` would,
-        # without an integer modulo per point (the largest part of this function's time)
-        return (dist_cells <= r[lo]) & (dist_cells <= r[lo + 1])
+        np.floor(ang, out=ang)
+        # conservative: within the free range of both rays bracketing the point's bearing
+        # (their minimum, `bracket_ranges`). floor(ang) lies in [-n/2, n/2] (n >= 16), so
+        # negative indexing wraps as `% n` would, without an integer modulo per point
+        return dist_cells <= b[ang.astype(np.intp)]
 
     def disc_cells(self, comps, xy, max_range_m: float, min_range_m: float, stride: int):
         """(rows, cols, labels, pts) of the traversable cells (component label > 0 in
