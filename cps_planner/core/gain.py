@@ -140,13 +140,16 @@ def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells
     w = wsum.shape[1]
     m = dj.size
     vals = np.zeros(k * m + 1, np.uint8)          # + 1: a ray's prefix may end the array
-    vals[:-1] = wsum.ravel()[(c[:, 1] * w + c[:, 0])[:, None] + (dj * w + di)[None, :]].ravel()
+    flat, off, rows = wsum.ravel(), dj * w + di, vals[:-1].reshape(k, m)
+    for q in range(k):                             # one candidate's disc at a time (cache)
+        np.take(flat, off + (c[q, 1] * w + c[q, 0]), out=rows[q])
     q = np.arange(n_rays) * 1024.0 + ranges
     pos = np.searchsorted(key, q.ravel(), side='right').reshape(q.shape)
     first = np.broadcast_to(starts[:-1], pos.shape)
     base = (np.arange(k) * m)[:, None]
+    # int32 sums are exact: a bin holds far fewer than 2^31 / (s * s) blocks
     seg = np.add.reduceat(vals, np.stack([first + base, pos + base], axis=-1).ravel(),
-                          dtype=np.int64)[0::2].reshape(k, n_rays)
+                          dtype=np.int32)[0::2].reshape(k, n_rays)
     seg[pos == first] = 0                  # an empty prefix (reduceat gives one element)
     counts = seg.sum(axis=1).astype(float)
     return counts, ranges, n_rays
