@@ -44,10 +44,14 @@ def _single_thread():
 def kmeans(x: np.ndarray, k: int, n_init: int = 1, seed: int = 0):
     """(labels (N,), centres (k, d)): scikit-learn's K-means of the points `x` (N, d) with
     k clusters (k <= N), seeded."""
-    from sklearn.cluster import KMeans  # heavy import, only where clustering is used
+    import sklearn  # heavy import, only where clustering is used
+    from sklearn.cluster import KMeans
 
     km = KMeans(n_clusters=int(k), n_init=int(n_init), random_state=int(seed) % (2 ** 32))
-    with _single_thread():
+    # the parameters are valid and x finite by construction: scikit-learn's checks skipped
+    # (the same clustering; they cost about a tenth of a small fit)
+    with _single_thread(), sklearn.config_context(assume_finite=True,
+                                                  skip_parameter_validation=True):
         labels = km.fit_predict(np.asarray(x, dtype=float))
     return labels, km.cluster_centers_
 
