@@ -272,3 +272,41 @@ def test_visible_points_equal_the_two_ray_rule(room_analysis):
             ref = (d <= r[lo]) & (d <= r[lo + 1])
             assert np.array_equal(sight.visible_points(xy, 12.0, pts, d), ref)
             assert 0 < ref.sum() < ref.size
+
+
+def _disc_cells_reference(sight, comps, xy, max_range_m, min_range_m, st):
+    """`SightMap.disc_cells` written on the per-cell arrays (the reference)."""
+    uv = sight.xy_to_uv(xy)[0]
+    res = sight.grid.resolution
+    rc, rmin = max_range_m / res, min_range_m / res
+    cw = comps.window
+    j0, j1, i0, i1 = visibility._disc_window(sight.window, uv, rc)
+    j0, j1, i0, i1 = max(j0, cw[0]), min(j1, cw[1]), max(i0, cw[2]), min(i1, cw[3])
+    lr = np.arange(j0 + (-j0) % st, j1, st)
+    lc = np.arange(i0 + (-i0) % st, i1, st)
+    lab = comps.labels[lr[0] - cw[0]:j1 - cw[0]:st, lc[0] - cw[2]:i1 - cw[2]:st]
+    with np.errstate(invalid='ignore'):
+        half = np.sqrt(rc * rc - (lr + 0.5 - uv[1]) ** 2)
+    ok = (lab > 0) & (lc[None, :] + 0.5 >= uv[0] - half[:, None]) & \
+        (lc[None, :] + 0.5 <= uv[0] + half[:, None])
+    rr, cc = np.nonzero(ok)
+    rows, cols, labels = lr[rr], lc[cc], lab[rr, cc]
+    d = np.hypot(cols + 0.5 - uv[0], rows + 0.5 - uv[1])
+    keep = (d >= rmin) & (d <= rc)
+    rows, cols, labels, d = rows[keep], cols[keep], labels[keep], d[keep]
+    pts = np.stack([cols, rows], axis=1).astype(np.float32) + np.float32(0.5)
+    vis = sight.visible_points(xy, max_range_m, pts, d.astype(np.float32))
+    return rows[vis], cols[vis], labels[vis], pts[vis], (rows, cols, labels)
+
+
+@pytest.mark.parametrize('stride', [1, 2, 3])
+def test_disc_cells_equal_the_per_cell_reference(room_analysis, stride):
+    a = room_analysis
+    sight = sight_map(a, VisibilityParams(max_range_m=12.0))
+    comps = components(a)
+    for xy in ([7.0, 10.0], [12.1, 10.0], [20.0, 12.5], [28.3, 1.7]):
+        got = sight.disc_cells(comps, xy, 12.0, 1.3, stride)
+        ref = _disc_cells_reference(sight, comps, xy, 12.0, 1.3, stride)
+        for x, y in zip(got[:4] + got[4], ref[:4] + ref[4]):
+            assert x.dtype == y.dtype and np.array_equal(x, y)
+        assert got[0].size > 100

@@ -482,20 +482,23 @@ class SightMap:
         lab = comps.labels[lr[0] - cw[0]:j1 - cw[0]:st, lc[0] - cw[2]:i1 - cw[2]:st] \
             if lr.size and lc.size else np.zeros((0, 0), np.int32)
         # rows within range: column spans from the half-chords (no per-cell distance yet)
+        cu, cv = lc + 0.5, lr + 0.5                    # lattice centres per column / row
         with np.errstate(invalid='ignore'):
-            half = np.sqrt(rc * rc - (lr + 0.5 - uv[1]) ** 2)
+            half = np.sqrt(rc * rc - (cv - uv[1]) ** 2)
         ok = lab > 0
-        ok &= (lc[None, :] + 0.5 >= uv[0] - half[:, None]) & \
-            (lc[None, :] + 0.5 <= uv[0] + half[:, None])
-        rr, cc = nonzero2(ok)
-        rows, cols, labels = lr[rr], lc[cc], lab[rr, cc]
-        d = np.hypot(cols + 0.5 - uv[0], rows + 0.5 - uv[1])
+        ok &= (cu[None, :] >= uv[0] - half[:, None]) & (cu[None, :] <= uv[0] + half[:, None])
+        flat = np.flatnonzero(ok)
+        rr = flat // lab.shape[1]
+        cc = flat - rr * lab.shape[1]
+        # per-cell values gathered from per-row / per-column ones (the same numbers)
+        d = np.hypot(np.take(cu - uv[0], cc), np.take(cv - uv[1], rr))
         keep = (d >= rmin) & (d <= rc)
-        rows, cols, labels, d = select(keep, rows, cols, labels, d)
+        rr, cc, d = select(keep, rr, cc, d)
+        rows, cols = np.take(lr, rr), np.take(lc, cc)
+        labels = lab[rr, cc]
         pts = np.empty((rows.size, 2), np.float32)
-        pts[:, 0] = cols
-        pts[:, 1] = rows
-        pts += np.float32(0.5)
+        np.take(lc.astype(np.float32) + np.float32(0.5), cc, out=pts[:, 0])
+        np.take(lr.astype(np.float32) + np.float32(0.5), rr, out=pts[:, 1])
         vis = self.visible_points(xy, max_range_m, pts, d.astype(np.float32))
         if len(self._discs) > 32:
             self._discs.clear()
