@@ -34,7 +34,7 @@ import weakref
 import numpy as np
 from scipy import ndimage
 
-from cps_planner.core.maps import (dilate_box, MapAnalysis, nonzero2, select, unique_ints,
+from cps_planner.core.maps import (dilate_box, MapAnalysis, select, unique_ints,
                                    uv_to_world, world_to_uv)
 # the planning cores share one error type (defined with the parent planner), re-exported here
 from cps_planner.core.parent import PlanningError
