@@ -323,6 +323,8 @@ class ParentPlannerNode(_MapInput, Node):
 class ChildPlannerNode(_MapInput, Node):
     def __init__(self, name: str = 'child_planner_node', **kw):
         super().__init__(name, **kw)
+        import networkx  # noqa: F401  (the subgoal planner's; ~0.14 s, now, not in a cycle)
+
         p = self.p = declare(self, CHILD)
         self.core = build_planner(p, child=True)
         self.children = list(p.child_names)
