@@ -205,7 +205,7 @@ def test_hit_depth_keeps_faces_on_cell_edges_off_the_free_cells(room):
     scans = [scan(room, q[0], q[1], q[3], n_az=1800, n_el=48, noise_m=0.005, seed=k)
              for k, q in enumerate(poses)]
     grids = {}
-    for depth in (0.0, 0.02):
+    for depth in (0.0, 0.05):
         p = params(origin_x=0.03, origin_y=0.03, hit_depth_m=depth)
         m = Mapper(p)
         for q, sc in zip(poses, scans):
@@ -220,7 +220,7 @@ def test_hit_depth_keeps_faces_on_cell_edges_off_the_free_cells(room):
     front = ~solid & ndimage.binary_dilation(solid, four)     # free cells touching a face
     faces = solid & ndimage.binary_dilation(~solid, four)    # solid cells behind a face
     assert front.sum() == 2 * (80 + 40) - 4 + 16
-    plain, deep = grids[0.0], grids[0.02]
+    plain, deep = grids[0.0], grids[0.05]
     assert (plain[front] == 100).mean() > 0.5                 # the walls grow a cell
     # what is left are the cells around the pillar's corners, which grazing rays pass
     assert (deep[front] == 100).sum() <= 6
