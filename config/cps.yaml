@@ -85,7 +85,7 @@ mapper_node:
     n_azimuth_bins: 1800  # free-range profile bins per scan [8, 100000]
     free_max_range_m: 30.0  # cells farther from the scanner are not freed, m [0.1, 1000.0]
     traversed_radius_m: 0.4  # cells this close to a path a robot drove to its end stay free, unless occupied when it drove (0: off), m [0.0, 10.0]
-    hit_depth_m: 0.05  # an in-band return marks the cell this far behind it along its ray (a wall face on a cell boundary marks the wall cell), m [0.0, 1.0]
+    hit_depth_m: 0.0  # an in-band return marks the cell this far behind it along its ray (a wall face on a cell boundary marks the wall cell), m [0.0, 1.0]
     out_dir: ''  # folder for scans/, model.ply and map.yaml (empty: memory only)
     model_max_points: 200000  # points in the /mapper/model preview [0, 10000000]
 

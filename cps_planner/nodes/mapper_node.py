@@ -61,7 +61,7 @@ PARAMS = [
           (0.1, 1000.0)),
     Param('traversed_radius_m', 0.4, 'cells this close to a path a robot drove to its end '
           'stay free, unless occupied when it drove (0: off), m', (0.0, 10.0)),
-    Param('hit_depth_m', 0.05, 'an in-band return marks the cell this far behind it along '
+    Param('hit_depth_m', 0.0, 'an in-band return marks the cell this far behind it along '
           'its ray (a wall face on a cell boundary marks the wall cell), m', (0.0, 1.0)),
     Param('out_dir', '', 'folder for scans/, model.ply and map.yaml (empty: memory only)'),
     Param('model_max_points', 200000, 'points in the /mapper/model preview', (0, 10000000)),
