@@ -343,3 +343,25 @@ def test_constructor_validation():
         Localizer(2, initial_cov=-np.eye(4))
     with pytest.raises(LocalizationError, match='n_children'):
         Localizer(0)
+
+
+@pytest.mark.parametrize('mode', ['2d', '3d'])
+def test_zero_variances_are_floored_not_singular(mode):
+    """A driver reporting variance 0 (exact or unknown) gets MIN_VAR: the epochs are used,
+    the poses exact, the covariance tiny but positive (before: LinAlgError, singular)."""
+    from cps_planner.core.localizer import MIN_VAR
+
+    loc = Localizer(2, mode=mode)
+    hh = (1.2, 0.6) if mode == '3d' else (0.0, 0.0)
+
+    def zero(ep):
+        for f in ('var_range', 'var_azimuth', 'var_elevation'):
+            ep[f] = 0.0
+        return ep
+
+    for p0, ch, p1 in traverse(cycles=3):
+        loc.locate_children(zero(exact_epoch(p0, ch, h_ts=hh[0], h_m=hh[1])))
+        res = loc.resect_parent(zero(exact_epoch(p1, ch, h_ts=hh[0], h_m=hh[1])))
+        assert abs(res.pose.x_m - p1[0]) < 1e-6 and abs(res.pose.y_m - p1[1]) < 1e-6
+    cov = res.pose.cov
+    assert MIN_VAR[0] / 10 < cov[0, 0] < (1e-4) ** 2     # positive, below (0.1 mm)²

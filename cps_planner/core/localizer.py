@@ -8,7 +8,8 @@ Measurement model: the parent's total station is levelled, at `total_station_hei
 the parent's base (x, y, z); azimuth is counter-clockwise from the parent's heading (yaw);
 each child's marker is `marker_height_m` above the child's base. One measurement is
 (range = slope distance [m], azimuth [rad], elevation [rad]) with independent noises whose
-variances the epoch carries (see `cps_planner.core.measurement.TotalStationSpec`).
+variances the epoch carries (see `cps_planner.core.measurement.TotalStationSpec`), floored
+at `MIN_VAR` (a reported 0 would make the estimate singular).
 
 The two CPS operations:
 - `locate_children`: the parent stands; each measured child's new position is
@@ -42,6 +43,10 @@ ARCSEC = np.pi / (180.0 * 3600.0)
 FIELDS = tuple(name for name, _ in MEASUREMENT_FIELDS)
 PARENT = 'parent'
 UNOBSERVED_VAR = 1.0e6    # rad² / m², default variance of components that are not estimated
+# the least variance an epoch's measurement is given (range m², azimuth and elevation rad²):
+# a driver that reports 0 (an exact or an unknown variance) would make the normal equations
+# singular; 0.01 mm and 0.02 arcsec are far below any total station's noise
+MIN_VAR = np.array([1.0e-5 ** 2, 1.0e-7 ** 2, 1.0e-7 ** 2])
 
 
 class LocalizationError(ValueError):
@@ -690,7 +695,7 @@ class Localizer:
                 raise LocalizationError(
                     f'range[{i}]={r!r} with elevation {rae[i, 2]!r}: horizontal distance is '
                     f'zero, azimuth undefined')
-        return tgt.astype(int), rae, var
+        return tgt.astype(int), rae, np.maximum(var, MIN_VAR)
 
     # the two CPS operations
     def locate_children(self, epoch) -> LocateResult:
@@ -704,8 +709,11 @@ class Localizer:
                 f'target={k}: measured {int(counts.max())} times in one locate epoch '
                 f'(average the repeated measurements first)')
         meas, mvar = self.model.model_measurements(rae, var)
-        self.state_, self.cov_ = locate_step(self.model, self.state_, self.cov_, tgt,
-                                             meas[None], mvar[None])
+        try:
+            self.state_, self.cov_ = locate_step(self.model, self.state_, self.cov_, tgt,
+                                                 meas[None], mvar[None])
+        except np.linalg.LinAlgError as e:
+            raise LocalizationError(f'epoch: degenerate locate geometry ({e})') from None
         self.located_[tgt] = True
         return LocateResult(tuple(int(t) for t in tgt),
                             tuple(self.child_position(int(t)) for t in tgt), self.parent_pose())
@@ -731,9 +739,12 @@ class Localizer:
             if s.shape != (4,) or not np.all(np.isfinite(s)):
                 raise LocalizationError(f'start={start!r}: must be 4 finite numbers')
             p0 = s[m.parent_dims][None]
-        sol = resect_step(m, self.state_, self.cov_, tgt, meas[None], mvar[None], start=p0,
-                          tol_m=self.tol_m, max_iter=self.max_iter,
-                          min_spread_rad=self.min_spread_rad)
+        try:
+            sol = resect_step(m, self.state_, self.cov_, tgt, meas[None], mvar[None],
+                              start=p0, tol_m=self.tol_m, max_iter=self.max_iter,
+                              min_spread_rad=self.min_spread_rad)
+        except np.linalg.LinAlgError as e:
+            raise LocalizationError(f'epoch: degenerate resection geometry ({e})') from None
         self.state_, self.cov_ = sol.state, sol.cov
         chi2 = float(sol.chi2[0])
         p_value = float(stats.chi2.sf(chi2, sol.dof)) if sol.dof > 0 else 1.0
