@@ -155,3 +155,46 @@ def test_bad_children_name_the_field(field):
         plan_children(field, P, T, [(19.5, 25.0), (99.0, 25.0)])
     with pytest.raises(PlanningError, match='children_xy'):
         plan_children(field, P, T, [(19.5, math.nan), (20.0, 25.0)])
+
+
+def test_a_blocked_sight_line_is_not_planned_again(field):
+    """The total station at P did not see child 0 where it was sent: that placement, and the
+    cells behind it along the line from P, are left out; a line from elsewhere changes
+    nothing; a child standing there does not stay."""
+    from cps_planner.core.child import ChildPlanner
+    from cps_planner.core.visibility import blocked_by_lines
+
+    cp = ChildPlanner(ANGLE, VIS)
+    first = cp.plan(field, P, T, NEAR_P)
+    assert first.valid
+    c0 = first.targets_xy[0]
+    line = np.array([[P, c0]])
+    cp.set_blocked(line)
+    again = cp.plan(field, P, T, NEAR_P)
+    _check_valid(field, again)
+    gone = blocked_by_lines(again.and_region.xy, P, T, line, ANGLE.blocked_radius_m)
+    assert not gone.any() and again.and_region.count < first.and_region.count
+    assert again.and_region.stages_ms['blocked_cells'] > 0
+    assert np.hypot(*(again.targets_xy - c0).T).min() > ANGLE.blocked_radius_m
+    # a line whose station is neither P nor T does not apply
+    cp.set_blocked(np.array([[P + [0.0, 8.0], c0]]))
+    assert np.allclose(cp.plan(field, P, T, NEAR_P).targets_xy, first.targets_xy)
+    # a child that stands on the blocked line moves: it did not answer from there
+    cp.set_blocked(line)
+    stay = cp.plan(field, P, T, np.array([c0, NEAR_P[1]]))
+    assert stay.valid and stay.moved[0]
+    # the ray's own geometry: behind C along S -> C out, not in front of it
+    pts = np.array([P + 0.5 * (c0 - P), c0, c0 + 2.0 * (c0 - P) / np.hypot(*(c0 - P))])
+    assert blocked_by_lines(pts, P, T, line, 0.5).tolist() == [False, True, True]
+    cp.set_blocked(None)
+    assert cp.blocked.shape == (0, 2, 2)
+
+
+@pytest.mark.parametrize('lines,name', [(np.zeros((1, 2)), 'blocked_lines'),
+                                        (np.array([[[0.0, np.nan], [1.0, 1.0]]]),
+                                         r'blocked_lines\[0\]')])
+def test_bad_blocked_lines_name_the_field(lines, name):
+    from cps_planner.core.child import ChildPlanner
+
+    with pytest.raises(PlanningError, match=name):
+        ChildPlanner().set_blocked(lines)

@@ -45,8 +45,9 @@ import numpy as np
 
 from cps_planner.core.maps import MapAnalysis
 from cps_planner.core.visibility import (
-    _and_region, AndRegion, capped_clearance, check_xy, check_xy_array, components, ms_since,
-    pair_window, PlanningError, sight_map, SightMap, VisibilityParams, window_contains)
+    _and_region, AndRegion, capped_clearance, check_blocked_lines, check_xy, check_xy_array,
+    components, ms_since, pair_window, PlanningError, sight_map, SightMap, VisibilityParams,
+    window_contains)
 
 STRATEGIES = ('score', 'random', 'error_aware')
 
@@ -64,6 +65,8 @@ class ChildParams:
     region_stride: the AND region is searched on the lattice of every region_stride-th row
     and column (plus the children's own cells): 1 is every cell; 2 (0.2 m at 0.1 m/cell)
     costs a quarter and moves a pick by at most a cell.
+    blocked_radius_m: round a sight line the total station found blocked (`set_blocked`),
+    the AND cells this close to it, from its child's position outwards, are left out (m).
     """
 
     alpha_c: float = 1.0
@@ -83,6 +86,7 @@ class ChildParams:
     error_lookahead_m: float = 10.0   # error_aware: heading error weighed at this distance
     error_samples: int = 60           # error_aware: AND cells scored as pairs
     stay_tolerance: float = 0.1       # error_aware: children stay unless moving gains more
+    blocked_radius_m: float = 0.5     # a sight line found blocked rules out this much round it
 
     def __post_init__(self):
         for name in ('alpha_c', 'beta_c', 'd_target_m', 'clearance_cap_m',
@@ -106,7 +110,7 @@ class ChildParams:
             raise PlanningError('region_stride', self.region_stride, 'must be an int >= 1')
         if not isinstance(self.refine_rounds, int) or self.refine_rounds < 0:
             raise PlanningError('refine_rounds', self.refine_rounds, 'must be an int >= 0')
-        for name in ('error_lookahead_m', 'stay_tolerance'):
+        for name in ('error_lookahead_m', 'stay_tolerance', 'blocked_radius_m'):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise PlanningError(name, v, 'must be a finite number >= 0')
@@ -226,6 +230,15 @@ class ChildPlanner:
         self.seed = seed
         self.prior = None          # error_aware: (pose4, cov4) of the parent before a step
         self.error_model = None
+        self.blocked = np.zeros((0, 2, 2))   # sight lines the total station found blocked
+
+    def set_blocked(self, lines=None):
+        """Sight lines the total station found blocked: (M, 2, 2), each (station xy, child
+        xy) in m, or None for none. From a station within `blocked_radius_m` of such a
+        station, the AND region leaves out the cells round the line from its child's
+        position outwards (`visibility.blocked_by_lines`), so that a placement that failed
+        is not planned again from the same inputs."""
+        self.blocked = check_blocked_lines('blocked_lines', lines)
 
     def set_prior(self, parent_xy=None, parent_cov=None):
         """The parent's estimate before the next step, for 'error_aware': `parent_cov`
@@ -262,7 +275,8 @@ class ChildPlanner:
         stages['child_labels_ms'] = ms_since(t1)
         region = _and_region(sight, comps, p, t, self.visibility,
                              sorted(set(kid_labels.tolist()) - {0}), self.params.region_stride,
-                             kids if self.params.keep_inside else None)
+                             kids if self.params.keep_inside else None, self.blocked,
+                             self.params.blocked_radius_m)
         stages.update(region.stages_ms)
         search = _Search(analysis, sight, region, p, t, kids, kid_labels, self.params,
                          self.visibility, np.random.default_rng(self.seed), stages)

@@ -140,12 +140,13 @@ class CpsPlanner:
         return analyze(grid, self.params.parent.map, crop=True)
 
     def plan_team(self, analysis, parent_xy, children_xy, ranked_xy, child_names=None,
-                  parent_cov=None):
+                  parent_cov=None, blocked_lines=None):
         """The child half: the first ranked target reachable with the CPS constraints, its
         subgoal steps (each with Eq. (2) child positions) and the first step's safe paths.
         parent_cov: the parent's pose covariance now ((4, 4) x, y, z, yaw or ROS (6, 6);
         m², rad²), used by the 'error_aware' child strategy (None: an exact pose).
-        Returns (state, reason, subgoal plan, target_xy, rank, steps, paths, stages_ms)."""
+        blocked_lines: sight lines the total station found blocked ((M, 2, 2), station xy
+        and child xy, m; `ChildPlanner.set_blocked`). Returns (state, reason, subgoal plan, target_xy, rank, steps, paths, stages_ms)."""
         t0 = time.perf_counter()
         p = self.params
         kids = np.asarray(children_xy, dtype=float).reshape(-1, 2)
@@ -158,6 +159,7 @@ class CpsPlanner:
         # localizer refuses 1 deg) when no candidate is reachable with the configured one
         for planner in self._subgoal_planners():
             planner.child_planner.set_prior(px, parent_cov)
+            planner.child_planner.set_blocked(blocked_lines)
             for rank, target in enumerate(np.asarray(ranked_xy)[:p.max_target_tries]):
                 sub = planner.plan(analysis, px, target, kids)
                 for name, v in sub.stages_ms.items():
@@ -207,9 +209,9 @@ class CpsPlanner:
             sub.steps, paths, stages
 
     def plan(self, grid: GridMap, parent_xy, children_xy, child_names=None,
-             parent_cov=None, scanned_xy=None) -> CyclePlan:
+             parent_cov=None, scanned_xy=None, blocked_lines=None) -> CyclePlan:
         """Both halves in one call (what planner_node composes from its two nodes);
-        parent_cov as for `plan_team`, scanned_xy as for `plan_parent`."""
+        parent_cov and blocked_lines as for `plan_team`, scanned_xy as for `plan_parent`."""
         t0 = time.perf_counter()
         pp, ranked = self.plan_parent(grid, parent_xy, scanned_xy)
         stages = {f'parent_{k}': v for k, v in pp.stages_ms.items()}
@@ -217,7 +219,8 @@ class CpsPlanner:
             stages['total_ms'] = (time.perf_counter() - t0) * 1e3
             return CyclePlan('done', pp.reason, pp, None, None, None, (), {}, stages)
         state, reason, sub, target, rank, steps, paths, st = self.plan_team(
-            pp.analysis, pp.parent_xy, children_xy, ranked, child_names, parent_cov)
+            pp.analysis, pp.parent_xy, children_xy, ranked, child_names, parent_cov,
+            blocked_lines)
         stages.update(st)
         stages['total_ms'] = (time.perf_counter() - t0) * 1e3
         return CyclePlan(state, reason, pp, sub, target, rank, steps, paths, stages)

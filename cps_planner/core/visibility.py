@@ -711,11 +711,58 @@ def _label_ok(lab: np.ndarray, reach_labels) -> np.ndarray:
     return np.isin(lab, reach_labels)
 
 
+def check_blocked_lines(name: str, lines) -> np.ndarray:
+    """(M, 2, 2) float array of sight lines found blocked, each (station xy, child xy) in
+    metres; None or empty -> (0, 2, 2). Raises PlanningError naming `name`."""
+    if lines is None:
+        return np.zeros((0, 2, 2))
+    try:
+        a = np.asarray(lines, dtype=float)
+    except (TypeError, ValueError):
+        raise PlanningError(name, lines, 'must be an (M, 2, 2) array of numbers') from None
+    if a.size == 0:
+        return np.zeros((0, 2, 2))
+    if a.ndim != 3 or a.shape[1:] != (2, 2):
+        raise PlanningError(name, list(a.shape), 'must have shape (M, 2, 2): (station xy, '
+                            'child xy) per line')
+    if not np.all(np.isfinite(a)):
+        k = int(np.flatnonzero(~np.isfinite(a).all(axis=(1, 2)))[0])
+        raise PlanningError(f'{name}[{k}]', a[k].tolist(), 'must be finite')
+    return a
+
+
+def blocked_by_lines(xy: np.ndarray, p, t, lines: np.ndarray, radius_m: float) -> np.ndarray:
+    """(K,) bool: the points `xy` (K, 2) that a sight line found blocked rules out for the
+    stations p and t. A line (S, C) applies when S lies within `radius_m` of p or t: the
+    instrument at S did not see a child at C, so something the map lacks stands between
+    them. Ruled out: the points within `radius_m` of the ray S -> C from C - radius_m
+    along it outwards (the obstruction hides what lies behind it in that direction; its
+    distance is not known)."""
+    out = np.zeros(xy.shape[0], dtype=bool)
+    if lines.shape[0] == 0 or xy.shape[0] == 0:
+        return out
+    st, ch = lines[:, 0], lines[:, 1]
+    near = (np.hypot(*(st - p).T) <= radius_m) | (np.hypot(*(st - t).T) <= radius_m)
+    for s, c in zip(st[near], ch[near]):
+        d = c - s
+        n = float(np.hypot(*d))
+        if n < 1e-9:
+            continue
+        d = d / n
+        rel = xy - s
+        along = rel @ d
+        perp = np.abs(rel[:, 0] * d[1] - rel[:, 1] * d[0])
+        out |= (along >= n - radius_m) & (perp <= radius_m)
+    return out
+
+
 def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityParams,
-                reach_labels=None, stride: int = 1, include_xy=None) -> AndRegion:
+                reach_labels=None, stride: int = 1, include_xy=None,
+                blocked=None, blocked_radius_m: float = 0.5) -> AndRegion:
     """The AND region (see `and_region`) on the lattice of cells whose row and column are
     multiples of `stride` (1: every cell), plus the cells of the points `include_xy`
-    ((N, 2) m, e.g. the children) that qualify."""
+    ((N, 2) m, e.g. the children) that qualify. `blocked`: (M, 2, 2) sight lines found
+    blocked (`blocked_by_lines`), whose cells are left out."""
     t0 = time.perf_counter()
     stages = {}
     g = sight.grid
@@ -816,8 +863,17 @@ def _and_region(sight: SightMap, comps: Components, p, t, params: VisibilityPara
     ok = sight.visible_points(t, params.max_range_m, pts)
     stages['fan_target_ms'] = ms_since(t1)
     rows, cols, labels = select(ok, rows, cols, labels)
-    stages['and_region_ms'] = ms_since(t0)
     reason = '' if rows.size else 'no traversable cell in range is visible from both stations'
+    if blocked is not None and blocked.shape[0] and rows.size:
+        gone = blocked_by_lines(_cells_to_xy(_geometry(g), rows, cols), p, t, blocked,
+                                blocked_radius_m)
+        if gone.any():
+            rows, cols, labels = select(~gone, rows, cols, labels)
+            stages['blocked_cells'] = float(gone.sum())
+            if not rows.size:
+                reason = ('every traversable cell visible from both stations lies behind a '
+                          'sight line the total station found blocked')
+    stages['and_region_ms'] = ms_since(t0)
     return AndRegion(shape=g.shape, window=win, rows=rows, cols=cols, labels=labels,
                      parent_xy=p, target_xy=t, reason=reason, stages_ms=stages,
                      grid_geometry=_geometry(g), stride=st)
