@@ -126,6 +126,7 @@ child_planner_node:
     unknown_blocks_sight: true  # unknown cells block robot-to-robot sight
     subgoal_step_m: 3.0  # extra subgoal stations every this many m of path [0.1, 100.0]
     max_target_tries: 5  # candidates tried when one is unreachable with CPS [1, 100]
+    blocked_radius_m: 0.5  # round a sight line the total station found blocked (/cps/blocked_sight), children are not placed this close to it again, m [0.0, 100.0]
     markers_max_points: 4000  # cap of points per marker [10, 1000000]
 
 coordinator_node:

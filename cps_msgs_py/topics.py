@@ -148,6 +148,10 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     # campaign
     _T('/cps/state', 'diagnostic_msgs/msg/DiagnosticStatus', 'STATUS', '-', 'coordinator_node',
        'campaign state: phase, scan count, cycle, retries'),
+    _T('/cps/blocked_sight', 'geometry_msgs/msg/PoseArray', 'MAP', 'map (map_frame)',
+       'coordinator_node', 'sight lines the total station found blocked, poses in pairs '
+       '(station, child position it did not measure); the child planner does not place a '
+       'child there again'),
 )}
 
 SERVICES: dict[str, Service] = {s.name: s for s in (

@@ -388,6 +388,7 @@ class _Engine:
         self.map_version = 0
         self.analysis = None          # (map_version, MapAnalysis) for the safe paths
         self.last_plan = None         # (inputs key, CyclePlan)
+        self.blocked: list = []       # as coordinator_node's /cps/blocked_sight: (S, C) pairs
         self.tracks: dict = {}
         for r in self.team.robots:
             self._track(f'/sim/{r.name}/true_pose', r.x, r.y)
@@ -485,7 +486,7 @@ class _Engine:
             return
         px, py, _ = self.est(self.parent)
         kxy = np.array([k[:2] for k in kids], dtype=float)
-        key = (self.map_version, px, py, tuple(kxy.ravel().tolist()))
+        key = (self.map_version, px, py, tuple(kxy.ravel().tolist()), len(self.blocked))
         if self.last_plan is not None and self.last_plan[0] == key:
             cp = self.last_plan[1]          # deterministic: the same inputs, the same plan
         else:
@@ -495,7 +496,8 @@ class _Engine:
                 scanned = np.array([s[1:3] for s in self.stations], dtype=float)
                 cp = self.planner.plan(grid, (px, py), kxy, self.children,
                                        parent_cov=self.loc.parent_pose().cov,
-                                       scanned_xy=scanned)
+                                       scanned_xy=scanned,
+                                       blocked_lines=np.array(self.blocked).reshape(-1, 2, 2))
             except PlanningError as e:
                 self.time_s['plan'] += time.perf_counter() - t0
                 try:
@@ -638,6 +640,8 @@ class _Engine:
             except loc_error as e:
                 err = e
             self._track_estimates()
+        if rejected:
+            self._blocked_lines(a.program, rejected)
         if not seen or (a.program == 'points' and rejected):
             self.failure(f'measurement {a.program}: {message}')
             return
@@ -650,6 +654,21 @@ class _Engine:
             self.stale.discard(r)
         if a.program == 'resection':
             self.resection_angles.append(self._angles_deg(team, epoch.targets))
+
+    def _blocked_lines(self, program: str, rejected: dict):
+        """As coordinator_node: a child the total station did not measure gives a sight
+        line (station, child) the planner does not plan again: for measure-points the
+        parent's known station and the position the child was sent to, for a resection the
+        station the parent was sent to and the child's known position."""
+        for child in rejected:
+            if program == 'points':
+                s, c = self.est(self.parent), self.last_paths.get(child)
+                c = None if c is None else c[-1]
+            else:
+                s, c = self.last_paths.get(self.parent), self.est(child)
+                s = None if s is None else s[-1]
+            if s is not None and c is not None:
+                self.blocked.append(((float(s[0]), float(s[1])), (float(c[0]), float(c[1]))))
 
     @staticmethod
     def _angles_deg(team, targets) -> tuple:

@@ -185,3 +185,54 @@ def test_scanned_stations_are_not_chosen_again(planner):
     again = pose_from_msg(c.wait_message('/planner/parent_target', 30, count=n + 1))
     assert (again.x_m, again.y_m) == pytest.approx((tgt.x_m, tgt.y_m), abs=1e-6)
     assert proc.alive()
+
+
+def test_blocked_sight_lines_move_the_children(planner):
+    """The coordinator's /cps/blocked_sight: a child the total station did not see from a
+    station is not placed there again (as the core with the same lines); malformed arrays
+    are rejected by name and the last good one is kept."""
+    nodes, c, proc, grid, world, *_ = planner
+    from geometry_msgs.msg import Pose, PoseArray
+    from cps_planner.core.visibility import blocked_by_lines
+
+    def poses(xys, frame='map'):
+        msg = PoseArray()
+        msg.header.frame_id = frame
+        for x, y in xys:
+            q = Pose()
+            q.position.x, q.position.y, q.orientation.w = float(x), float(y), 1.0
+            msg.poses.append(q)
+        return msg
+
+    def replan():
+        n = {k: len(c.messages(f'/planner/{k}/target')) for k in ('child1', 'child2')}
+        assert c.call(Trigger, '/planner/replan').success
+        return np.array([[(m := pose_from_msg(c.wait_message(f'/planner/{k}/target', 30,
+                                                                count=n[k] + 1))).x_m, m.y_m]
+                         for k in ('child1', 'child2')])
+    scan_pub = c.publisher('/mapper/scan_poses', PoseArray, qos.MAP)
+    pub = c.publisher('/cps/blocked_sight', PoseArray, qos.MAP)
+    c.wait_subscribers(scan_pub)
+    c.wait_subscribers(pub)
+    scan_pub.publish(poses([]))
+    wait_for(lambda: 'scan poses: 0 station(s)' in proc.log_text(), 15, 'scan poses cleared')
+    first = replan()
+    line = np.array([[world.start_xy, first[0]]])
+    pub.publish(poses(line.reshape(-1, 2)))
+    wait_for(lambda: 'blocked sight lines: 1;' in proc.log_text(), 15, 'blocked lines taken')
+    kids = replan()
+    assert not blocked_by_lines(kids, np.asarray(world.start_xy), np.asarray(world.start_xy),
+                                line, 0.5).any()
+    assert np.hypot(*(kids[0] - first[0])) > 0.5
+    from rclpy.serialization import deserialize_message, serialize_message
+    wire = from_msg(deserialize_message(serialize_message(to_msg(grid)), OccupancyGrid))
+    core = _core_planner().plan(wire, world.start_xy, KIDS, blocked_lines=line)
+    assert kids == pytest.approx(core.steps[0].children_xy, abs=1e-6)
+    for bad, text in ((poses([*line.reshape(-1, 2), (1.0, 1.0)]), '3 poses, expected pairs'),
+                      (poses([(1.0, float('nan')), (2.0, 2.0)]), 'poses[0]'),
+                      (poses(line.reshape(-1, 2), frame='odom'), "header.frame_id 'odom'")):
+        pub.publish(bad)
+        wait_for(lambda: 'blocked sight lines rejected' in proc.log_text() and
+                 text in proc.log_text(), 15, text)
+    assert replan() == pytest.approx(kids, abs=1e-6)
+    assert proc.alive()

@@ -5,7 +5,9 @@ Cycle: plan (from planner_node's topics) -> for each step: children drive (Voron
 resects itself from them -> at the target the laser scans -> the mapper's new map -> plan again.
 It finishes when the planner reports `done` (no candidate with enough expected new area), or at
 `max_scans`. A goal not reached or a measurement missing: the robot concerned returns to its last
-known position and the planner is asked again, at most `max_retries` times in a row.
+known position and the planner is asked again, at most `max_retries` times in a row. A child
+the total station did not measure is published as a blocked sight line (/cps/blocked_sight),
+so that the deterministic planner does not plan the same placement again.
 
 All waiting is done in a steady-clock state machine (no blocking calls in callbacks); driving
 deadlines follow the simulated clock (`use_sim_time`), service deadlines the wall clock.
@@ -18,7 +20,7 @@ import re
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import Pose, PoseArray, PoseWithCovarianceStamped
 from nav_msgs.msg import Path
 from nav_msgs.srv import GetPlan
 import numpy as np
@@ -134,6 +136,8 @@ class CoordinatorNode(Node):
         self.goal_seq = 0
         self.last_paths = {}             # robot -> the (N, 3) path it was last sent along
         self.history = []                # (scan, x, y) of the scan stations (estimates)
+        self.blocked = []                # ((station x, y), (child x, y)) not seen from there
+        self.blocked_pub = self.create_publisher(PoseArray, '/cps/blocked_sight', qos.MAP)
         self.steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(1.0 / p.tick_hz, self.tick, clock=self.steady)
         self.publish_state()
@@ -334,6 +338,8 @@ class CoordinatorNode(Node):
         if not fut.done():
             return False
         res = fut.result()
+        if 'not measured' in res.message:
+            self.add_blocked(a.program, res.message.split('not measured', 1)[1])
         if not res.success or 'not measured' in res.message:
             if a.program == 'points' or not res.success:
                 self.failure(f'measurement {a.program}: {res.message}')
@@ -356,6 +362,40 @@ class CoordinatorNode(Node):
                 self.log(f'parent located at ({x:.3f}, {y:.3f}, yaw {yaw:.4f})')
             return True
         return False
+
+    def add_blocked(self, program: str, rejected: str):
+        """The children the total station did not measure (named in `rejected`) give sight
+        lines the planner does not plan again (/cps/blocked_sight): for measure-points the
+        parent's known station and where the child was sent, for a resection the station
+        the parent was sent to and the child's known position."""
+        added = []
+        for child in self.children:
+            if f"'{child}'" not in rejected:
+                continue
+            if program == 'points':
+                s, c = self.est.get(self.parent), self.last_paths.get(child)
+                c = None if c is None or not len(c) else c[-1]
+            else:
+                s, c = self.last_paths.get(self.parent), self.est.get(child)
+                s = None if s is None or not len(s) else s[-1]
+            if s is None or c is None:
+                continue
+            self.blocked.append(((float(s[0]), float(s[1])), (float(c[0]), float(c[1]))))
+            added.append(child)
+        if not added:
+            return
+        msg = PoseArray()
+        msg.header.frame_id = self.p.map_frame
+        msg.header.stamp = self.get_clock().now().to_msg()
+        for pair in self.blocked:
+            for x, y in pair:
+                q = Pose()
+                q.position.x, q.position.y = x, y
+                q.orientation.w = 1.0
+                msg.poses.append(q)
+        self.blocked_pub.publish(msg)
+        self.log(f'sight lines found blocked: {", ".join(added)} ({len(self.blocked)} in all); '
+                 'the planner does not place children there again')
 
     def begin_scan(self):
         before = int((self.mapper_status or {}).get('scans', 0))

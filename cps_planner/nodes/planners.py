@@ -37,7 +37,7 @@ from cps_planner.core.maps import MapParams
 from cps_planner.core.parent import ParentParams, PlanningError
 from cps_planner.core.planner import CpsPlanner, PlannerParams
 from cps_planner.core.subgoal import SubgoalParams
-from cps_planner.core.visibility import VisibilityParams
+from cps_planner.core.visibility import check_blocked_lines, VisibilityParams
 
 CHILD_STRATEGIES = {   # the paper's conditions of Section V-A-2, plus ours (Eq. 2 weights)
     'eq2': dict(alpha_c=1.0, beta_c=1.0, strategy='score'),            # (b) alpha_c = beta_c
@@ -101,6 +101,9 @@ CHILD = SHARED + [
           (0.1, 100.0)),
     Param('max_target_tries', 5, 'candidates tried when one is unreachable with CPS',
           (1, 100)),
+    Param('blocked_radius_m', 0.5, 'round a sight line the total station found blocked '
+          '(/cps/blocked_sight), children are not placed this close to it again, m',
+          (0.0, 100.0)),
     Param('markers_max_points', 4000, 'cap of points per marker', (10, 1000000)),
 ]
 
@@ -145,7 +148,8 @@ def build_planner(p, child: bool) -> CpsPlanner:
         kw = dict(
             child=ChildParams(d_target_m=p.d_target_m,
                               theta_target_rad=math.radians(p.theta_target_deg),
-                              min_separation_m=p.min_separation_m, **cs),
+                              min_separation_m=p.min_separation_m,
+                              blocked_radius_m=p.blocked_radius_m, **cs),
             visibility=VisibilityParams(min_range_m=p.ts_min_range_m + p.ts_range_margin_m,
                                         max_range_m=p.ts_max_range_m - p.ts_range_margin_m,
                                         unknown_blocks_sight=p.unknown_blocks_sight),
@@ -333,6 +337,8 @@ class ChildPlannerNode(_MapInput, Node):
         self.analysis_stamp = None
         self.ranked = None
         self.create_subscription(Path, '/planner/ranked_targets', self._on_ranked, qos.PLAN)
+        self.blocked = np.zeros((0, 2, 2))     # sight lines found blocked (coordinator)
+        self.create_subscription(PoseArray, '/cps/blocked_sight', self._on_blocked, qos.MAP)
         self.sub_pub = self.create_publisher(Path, '/planner/subgoals', qos.PLAN)
         self.target_pubs = {c: self.create_publisher(
             PoseStamped, topic('/planner/{child}/target').name_for(child=c), qos.PLAN)
@@ -355,6 +361,26 @@ class ChildPlannerNode(_MapInput, Node):
 
     def on_inputs(self, why):
         self.try_plan()
+
+    def _on_blocked(self, msg):
+        """/cps/blocked_sight: poses in pairs (station, child position it did not see)."""
+        if msg.header.frame_id != self.p.map_frame:
+            self.get_logger().error(f'blocked sight lines rejected: header.frame_id '
+                                    f'{msg.header.frame_id!r}, expected {self.p.map_frame!r}')
+            return
+        xy = np.array([(q.position.x, q.position.y) for q in msg.poses], dtype=float)
+        if len(xy) % 2:
+            self.get_logger().error(f'blocked sight lines rejected: {len(xy)} poses, expected '
+                                    'pairs (station, child)')
+            return
+        try:
+            lines = check_blocked_lines('poses', xy.reshape(-1, 2, 2))
+        except PlanningError as e:
+            self.get_logger().error(f'blocked sight lines rejected: {e}')
+            return
+        self.blocked = lines
+        self.get_logger().info(f'blocked sight lines: {len(lines)}; no child is placed within '
+                               f'{self.p.blocked_radius_m} m of them from those stations')
 
     def _on_ranked(self, msg):
         self.ranked = msg
@@ -395,7 +421,7 @@ class ChildPlannerNode(_MapInput, Node):
         try:
             state, reason, sub, target, rank, steps, paths, stages = self.core.plan_team(
                 self.analysis, (px, py), kids, ranked, self.children,
-                parent_cov=self.covs.get(self.p.parent_name))
+                parent_cov=self.covs.get(self.p.parent_name), blocked_lines=self.blocked)
         except PlanningError as e:
             self.get_logger().error(f'child planning failed: {e}')
             self.publish_status('error', str(e), plan_ns, map_ns)
