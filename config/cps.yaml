@@ -105,6 +105,7 @@ parent_planner_node:
     k_max: 16  # at most this many candidates [1, 1000]
     rescan_radius_m: 0.5  # candidates this close to a scanned station (the mapper's /mapper/scan_poses) are not chosen, m [0.0, 100.0]
     final_k_max: 96  # before "nothing left to see" with k_max clusters, the band is clustered again with up to this many [1, 10000]
+    min_candidates: 5  # fewer eligible candidates than this with k_max clusters: the band is clustered again with up to final_k_max and the new candidates are offered after the others (0: never) [0, 1000]
     min_fragment_m: 0.5  # border fragments shorter than this are ignored, m [0.0, 100.0]
 
 child_planner_node:

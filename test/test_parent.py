@@ -254,3 +254,34 @@ def test_scanned_stations_are_not_chosen_again():
     assert every.done and 'within 0.5 m of a scan station' in every.reason
     with pytest.raises(PlanningError, match=r"'scanned_xy\[1\]'"):
         planner.plan(known, start, seed=0, scanned_xy=[start, (1.0, math.nan)])
+
+
+def test_reserve_candidates_when_few_are_eligible_at_the_cap():
+    """Fewer than min_candidates eligible with the cluster cap reached: the finer clustering's
+    other candidates are added as reserves, ranked after the first clustering's (the target
+    and the first ranks do not change); with enough eligible, or min_candidates 0, none."""
+    from cps_planner.core.planner import candidate_order
+
+    known, start = _two_frontiers()
+
+    def plan(min_candidates, k_max=1):
+        return ParentPlanner(ParentParams(
+            min_gain_cells=0.0, final_k_max=8, min_candidates=min_candidates,
+            frontier=FrontierParams(k_max=k_max))).plan(known, start, seed=0)
+    off, on = plan(0), plan(5)
+    assert off.reserve is None and 'frontier_reserve' not in off.stages_ms
+    k = off.candidates_xy.shape[0]
+    assert on.reserve is not None and on.reserve[:k].sum() == 0 and on.reserve[k:].all()
+    assert on.candidates_xy.shape[0] > k and on.stages_ms['frontier_reserve'] > 0
+    assert np.array_equal(on.candidates_xy[:k], off.candidates_xy)
+    assert on.target_xy == off.target_xy
+    order = candidate_order(on, 'eq1')
+    first = candidate_order(off, 'eq1')
+    assert np.array_equal(order[:first.size], first)
+    assert on.reserve[order[first.size:]].all() and order.size > first.size
+    # reserves in score order among themselves, whatever their score against the first
+    rest = order[first.size:]
+    assert np.all(np.diff(on.score[rest]) <= 0)
+    # no reserve below the cap, or with enough eligible candidates
+    assert plan(5, k_max=8).reserve is None
+    assert plan(1).reserve is None

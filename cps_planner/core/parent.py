@@ -18,6 +18,10 @@ cluster count is capped at `frontier.k_max` to bound a cycle's cost; before it s
 left to see" with the cap reached, the planner clusters the band again with up to
 `final_k_max` clusters and scores those candidates (a long border late in a campaign has more
 fragments than the cap, and one centroid for several fragments may see nothing new).
+When fewer than `min_candidates` candidates are eligible with the cap reached, the finer
+clustering's other candidates are added as *reserve* candidates (`ParentPlan.reserve`),
+ranked after the first clustering's: the child half tries them only when none of those can be
+reached with the CPS constraints.
 Candidates within `rescan_radius_m` of a station scanned before (`scanned_xy`) are not
 eligible: in a static world a second scan from there sees what the first saw, whatever S
 (a 2D estimate) expects - without this a campaign can scan one spot for ever.
@@ -63,6 +67,7 @@ class ParentParams:
     geodesic_factor: int = 0        # block factor of the travel-distance graph; 0 = auto
     geodesic_max_nodes: int = 20_000  # auto factor: about this many graph nodes at most
     final_k_max: int = 96           # cluster cap of the check before "nothing left to see"
+    min_candidates: int = 5         # fewer eligible at the cap: reserve candidates (0: never)
     rescan_radius_m: float = 0.5    # candidates this close to a scan station are not chosen
     # (L enters Eq. 1 only as alpha / L; accuracy of the coarse factors: geodesic.py)
     map: MapParams = field(default_factory=MapParams)
@@ -77,6 +82,7 @@ class ParentParams:
         _check('geodesic_factor', self.geodesic_factor, integer=True)
         _check('geodesic_max_nodes', self.geodesic_max_nodes, lo=1, integer=True)
         _check('final_k_max', self.final_k_max, lo=1, integer=True)
+        _check('min_candidates', self.min_candidates, integer=True)
         _check('rescan_radius_m', self.rescan_radius_m)
         m = self.map
         _check('map.robot_radius_m', m.robot_radius_m)
@@ -143,6 +149,7 @@ class ParentPlan:
     params: ParentParams
     seed: int
     stages_ms: dict = field(default_factory=dict)
+    reserve: np.ndarray | None = None   # (K,) bool: from the second, finer clustering
 
     @property
     def candidates(self) -> tuple[Candidate, ...]:
@@ -276,13 +283,30 @@ class ParentPlanner:
                         target=target)
 
         terms = score_all(cands)
-        if terms['target'] is None and fr.k >= p.frontier.k_max and \
-                p.final_k_max > p.frontier.k_max:
+        finer = fr.k >= p.frontier.k_max and p.final_k_max > p.frontier.k_max
+        if terms['target'] is None and finer:
             fr = find_frontier(ana, reach, replace(p.frontier, k_max=p.final_k_max),
                                int(seed))
             lap('frontier_final')
             cands = fr.candidates_ij
             terms = score_all(cands)
+        elif finer and int(terms['eligible'].sum()) < p.min_candidates:
+            # few eligible targets at the cap: if none of them can be reached with the CPS
+            # constraints the campaign would end, while a finer clustering of the same
+            # border offers others; they are ranked after the first clustering's
+            fr2 = find_frontier(ana, reach, replace(p.frontier, k_max=p.final_k_max),
+                                int(seed))
+            lap('frontier_reserve')
+            more = fr2.candidates_ij
+            w = ana.grid.width
+            more = more[~np.isin(more[:, 1] * w + more[:, 0], cands[:, 1] * w + cands[:, 0])]
+            if more.shape[0]:
+                extra = score_all(more)
+                for key in ('reachable', 'potential_per_m', 'clearance_m', 'travel_m',
+                            'new_cells', 'score', 'eligible'):
+                    terms[key] = np.concatenate([terms[key], extra[key]])
+                terms['reserve'] = np.arange(cands.shape[0] + more.shape[0]) >= cands.shape[0]
+                cands = np.concatenate([cands, more])
         target = terms['target']
         reason = '' if target is not None else \
             f'nothing left to see: every candidate expects < {p.min_gain_cells} new cells' + (

@@ -77,11 +77,14 @@ class CyclePlan:
 
 
 def candidate_order(plan: ParentPlan, rule: str) -> np.ndarray:
-    """Indices of the eligible candidates, best first, under `rule`."""
+    """Indices of the eligible candidates, best first, under `rule`; reserve candidates
+    (`ParentPlan.reserve`) after the others."""
     idx = np.flatnonzero(plan.eligible)
     if idx.size == 0:
         return idx
     key = -plan.score[idx] if rule == 'eq1' else plan.travel_m[idx]
+    if plan.reserve is not None:
+        return idx[np.lexsort((key, plan.reserve[idx]))]
     return idx[np.argsort(key, kind='stable')]
 
 

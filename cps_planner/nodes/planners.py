@@ -77,6 +77,9 @@ PARENT = SHARED + [
           'mapper\'s /mapper/scan_poses) are not chosen, m', (0.0, 100.0)),
     Param('final_k_max', 96, 'before "nothing left to see" with k_max clusters, the band is '
           'clustered again with up to this many', (1, 10000)),
+    Param('min_candidates', 5, 'fewer eligible candidates than this with k_max clusters: the '
+          'band is clustered again with up to final_k_max and the new candidates are offered '
+          'after the others (0: never)', (0, 1000)),
     Param('min_fragment_m', 0.5, 'border fragments shorter than this are ignored, m',
           (0.0, 100.0)),
 ]
@@ -127,6 +130,7 @@ def build_planner(p, child: bool) -> CpsPlanner:
         parent = ParentParams(
             alpha=p.alpha, beta=p.beta, min_gain_cells=p.min_gain_cells, map=m,
             final_k_max=p.final_k_max, rescan_radius_m=p.rescan_radius_m,
+            min_candidates=p.min_candidates,
             frontier=FrontierParams(band_m=p.border_band_m, cluster_length_m=p.cluster_length_m,
                                     k_max=p.k_max, min_fragment_m=p.min_fragment_m),
             gain=GainParams(range_m=p.scanner_range_m))
