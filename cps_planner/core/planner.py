@@ -83,8 +83,9 @@ def candidate_order(plan: ParentPlan, rule: str) -> np.ndarray:
     if idx.size == 0:
         return idx
     key = -plan.score[idx] if rule == 'eq1' else plan.travel_m[idx]
-    if plan.reserve is not None:
-        return idx[np.lexsort((key, plan.reserve[idx]))]
+    reserve = getattr(plan, 'reserve', None)
+    if reserve is not None:
+        return idx[np.lexsort((key, reserve[idx]))]
     return idx[np.argsort(key, kind='stable')]
 
 
