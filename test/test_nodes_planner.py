@@ -68,6 +68,19 @@ def planner(tmp_path_factory):
             nodes.stop_all(check=True)
 
 
+def _pose_array(xys, frame='map'):
+    """A PoseArray of the points `xys` (x, y) in `frame`."""
+    from geometry_msgs.msg import Pose, PoseArray
+
+    msg = PoseArray()
+    msg.header.frame_id = frame
+    for x, y in xys:
+        q = Pose()
+        q.position.x, q.position.y, q.orientation.w = float(x), float(y), 1.0
+        msg.poses.append(q)
+    return msg
+
+
 def _core_planner():
     """The core planner as planner_node builds it from config/cps.yaml (its defaults)."""
     from types import SimpleNamespace
@@ -151,19 +164,11 @@ def test_scanned_stations_are_not_chosen_again(planner):
     """The mapper's /mapper/scan_poses: a station scanned before is no target; bad arrays
     are rejected by name and the last good one is kept."""
     nodes, c, proc, grid, world, *_ = planner
-    from geometry_msgs.msg import Pose, PoseArray
+    from geometry_msgs.msg import PoseArray
     first = pose_from_msg(c.wait_message('/planner/parent_target', 10))
     pub = c.publisher('/mapper/scan_poses', PoseArray, qos.MAP)
     c.wait_subscribers(pub)
-
-    def poses(xys, frame='map'):
-        msg = PoseArray()
-        msg.header.frame_id = frame
-        for x, y in xys:
-            q = Pose()
-            q.position.x, q.position.y, q.orientation.w = float(x), float(y), 1.0
-            msg.poses.append(q)
-        return msg
+    poses = _pose_array
     scanned = [world.start_xy, (first.x_m, first.y_m)]
     pub.publish(poses(scanned))
     wait_for(lambda: 'scan poses: 2 station(s)' in proc.log_text(), 15, 'scan poses taken')
@@ -192,17 +197,9 @@ def test_blocked_sight_lines_move_the_children(planner):
     station is not placed there again (as the core with the same lines); malformed arrays
     are rejected by name and the last good one is kept."""
     nodes, c, proc, grid, world, *_ = planner
-    from geometry_msgs.msg import Pose, PoseArray
+    from geometry_msgs.msg import PoseArray
     from cps_planner.core.visibility import blocked_by_lines
-
-    def poses(xys, frame='map'):
-        msg = PoseArray()
-        msg.header.frame_id = frame
-        for x, y in xys:
-            q = Pose()
-            q.position.x, q.position.y, q.orientation.w = float(x), float(y), 1.0
-            msg.poses.append(q)
-        return msg
+    poses = _pose_array
 
     def replan():
         n = {k: len(c.messages(f'/planner/{k}/target')) for k in ('child1', 'child2')}
