@@ -95,16 +95,23 @@ def _bin_template(range_cells: float, n_rays: int, stride: int):
     return dj[order], di[order], key, starts
 
 
-def block_sums(mask: np.ndarray, s: int) -> np.ndarray:
-    """out[j, i] = number of True cells of `mask` in [j, j+s) x [i, i+s) (zero beyond)."""
-    m = mask.astype(np.uint8)
+def block_sums(mask: np.ndarray, s: int, pad=((0, 0), (0, 0))) -> np.ndarray:
+    """out[j, i] = number of True cells of `mask` in [j, j+s) x [i, i+s) (zero beyond), of
+    `mask` padded by `pad` ((top, bottom), (left, right)) zero cells: separable, s - 1 row
+    and s - 1 column additions on one padded copy and one scratch array (uint8)."""
+    (t, b), (l, r) = pad
+    h, w = np.shape(mask)
+    ph, pw = h + t + b, w + l + r
+    out = np.zeros((ph, pw), np.uint8)
+    out[t:t + h, l:l + w] = mask
     if s == 1:
-        return m
-    h, w = m.shape
-    out = np.zeros((h, w), np.uint8)
-    for dy in range(s):
-        for dx in range(s):
-            out[:h - dy, :w - dx] += m[dy:, dx:]
+        return out
+    tmp = out.copy()                   # tmp: sums along rows of the s cells [i, i + s)
+    for dx in range(1, min(s, pw)):
+        tmp[:, :pw - dx] += out[:, dx:]
+    np.copyto(out, tmp)
+    for dy in range(1, min(s, ph)):
+        out[:ph - dy] += tmp[dy:]
     return out
 
 
@@ -129,29 +136,29 @@ def count_visible(blocked: np.ndarray, weight: np.ndarray, cells_ij, range_cells
     h, w = np.shape(weight)
     lo = np.maximum(0, -(cells.min(axis=0) + [di.min(), dj.min()]))
     hi = np.maximum(0, cells.max(axis=0) + [di.max(), dj.max()] + s - [w, h])
-    weight = np.asarray(weight, dtype=bool)
-    if lo.any() or hi.any():
-        weight = np.pad(weight, ((lo[1], hi[1]), (lo[0], hi[0])))
-    wsum = block_sums(weight, s)
+    wsum = block_sums(np.asarray(weight, dtype=bool), s, ((lo[1], hi[1]), (lo[0], hi[0])))
     c = cells + lo
-    # per candidate: block counts in (bin, distance) order, and per ray the sum over the
-    # prefix of its bin no farther than its free range (one binary search per ray, one
-    # segmented sum for all rays, no running sums)
+    # per candidate: its block counts in (bin, distance) order gathered into one reused row,
+    # their running sum (int32 from the uint8 counts: numpy's fast casting cumsum), and per
+    # ray the sum over the prefix of its bin no farther than its free range as a difference
+    # of two running sums (one binary search per ray); small reused buffers, no array of
+    # candidates x disc (whose fresh pages cost more than the sums)
     w = wsum.shape[1]
     m = dj.size
-    vals = np.zeros(k * m + 1, np.uint8)          # + 1: a ray's prefix may end the array
-    flat, off, rows = wsum.ravel(), dj * w + di, vals[:-1].reshape(k, m)
-    for q in range(k):                             # one candidate's disc at a time (cache)
-        np.take(flat, off + (c[q, 1] * w + c[q, 0]), out=rows[q])
     q = np.arange(n_rays) * 1024.0 + ranges
     pos = np.searchsorted(key, q.ravel(), side='right').reshape(q.shape)
-    first = np.broadcast_to(starts[:-1], pos.shape)
-    base = (np.arange(k) * m)[:, None]
-    # int32 sums are exact: a bin holds far fewer than 2^31 / (s * s) blocks
-    seg = np.add.reduceat(vals, np.stack([first + base, pos + base], axis=-1).ravel(),
-                          dtype=np.int32)[0::2].reshape(k, n_rays)
-    seg[pos == first] = 0                  # an empty prefix (reduceat gives one element)
-    counts = seg.sum(axis=1).astype(float)
+    first = starts[:-1]
+    flat, off = wsum.ravel(), dj * w + di
+    row = np.empty(m, np.uint8)
+    idx = np.empty(m, np.int64)
+    # int32 running sums are exact below 2^31 (at most s * s per block)
+    run = np.zeros(m + 1, np.int32 if m * s * s < 2 ** 31 else np.int64)
+    counts = np.empty(k)
+    for r in range(k):                             # one candidate's disc at a time (cache)
+        np.add(off, c[r, 1] * w + c[r, 0], out=idx)
+        np.take(flat, idx, out=row)
+        np.cumsum(row, dtype=run.dtype, out=run[1:])
+        counts[r] = int(run[pos[r]].sum()) - int(run[first].sum())
     return counts, ranges, n_rays
 
 
