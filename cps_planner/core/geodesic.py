@@ -385,16 +385,24 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
         step = np.array([[f, 0.0], [f, f]])
         side, diag = np.maximum(_dist(step[:, 0], step[:, 1], metric) * resolution_m, 1e-9)
         nf = int(sum(n_full))
-        wgt = np.empty(ua.size)
-        wgt[:n_full[0] + n_full[1]] = side
-        wgt[n_full[0] + n_full[1]:nf] = diag
-        wgt[nf:] = weight(ua[nf:], ub[nf:])
-        # the symmetric CSR from the (unique) edge list by scipy's stable counting sort
-        # (COO -> CSR): rows sorted, no duplicates, int32 indices
+        ns = n_full[0] + n_full[1]
+        e = ua.size
+        # both directions of every edge: rows (ua, ub), columns (ub, ua), lengths twice
         i32 = np.int32 if n < 2 ** 31 - 1 else np.int64
-        g0 = sparse.csr_matrix((np.concatenate([wgt, wgt]),
-                                (np.concatenate([ua, ub]).astype(i32),
-                                 np.concatenate([ub, ua]).astype(i32))), shape=(n, n))
+        rows, cols, wgt = np.empty(2 * e, i32), np.empty(2 * e, i32), np.empty(2 * e)
+        rows[:e] = cols[e:] = ua
+        rows[e:] = cols[:e] = ub
+        wgt[:ns] = side
+        wgt[ns:nf] = diag
+        wgt[nf:e] = weight(ua[nf:], ub[nf:])
+        wgt[e:] = wgt[:e]
+        # the symmetric CSR by scipy's counting sort (COO -> CSR). The edges are unique by
+        # construction: the COO is declared canonical, which skips the duplicate summing
+        # and its sort of each row's columns (Dijkstra's distances and `_ring` do not
+        # depend on the order of a row's columns)
+        coo = sparse.coo_matrix((wgt, (rows, cols)), shape=(n, n))
+        coo.has_canonical_format = True
+        g0 = coo.tocsr()
     # virtual source n: joined to the start's node and its neighbours by straight segments
     nb = _ring(g0, sn, rings)
     sw = np.maximum(_dist(uv[nb, 0] - si - 0.5, uv[nb, 1] - sj - 0.5, metric) * resolution_m,
