@@ -232,15 +232,22 @@ def _simple_blocks(t: np.ndarray, f: int):
 
 def _block_counts(t: np.ndarray, f: int) -> np.ndarray:
     """(hb, wb) number of True cells of `t` in each f x f block (blocks past the edge padded
-    with False): two reductions along contiguous axes, no temporary of the grid's size."""
+    with False): f - 1 additions of whole block rows, then f - 1 of strided columns (numpy's
+    reductions over a short axis of length f are several times slower)."""
     h, w = t.shape
     hb, wb = -(-h // f), -(-w // f)
     if (hb * f, wb * f) != (h, w):
         p = np.zeros((hb * f, wb * f), bool)
         p[:h, :w] = t
         t = p
-    rows = t.reshape(hb, f, wb * f).view(np.uint8).sum(axis=1, dtype=np.uint16)
-    return rows.reshape(hb, wb, f).sum(axis=2, dtype=np.int32)
+    u = np.ascontiguousarray(t).view(np.uint8).reshape(hb, f, wb * f)
+    rows = u[:, 0].astype(np.uint16)                # (hb, wb * f): sums over block rows
+    for k in range(1, f):
+        rows += u[:, k]
+    out = rows[:, 0::f].astype(np.int32)
+    for k in range(1, f):
+        out += rows[:, k::f]
+    return out
 
 
 def _labelled_blocks(t: np.ndarray, f: int):
