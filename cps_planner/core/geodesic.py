@@ -348,6 +348,30 @@ def _labelled_blocks(t: np.ndarray, f: int):
             np.concatenate(fb + [key % n]), [x.size for x in fa])
 
 
+def _block_window_nodes(block_node, part_index, part_nodes, bj: int, bi: int, r: int):
+    """Nodes of the blocks within `r` blocks (Chebyshev) of block (bj, bi) (labelled
+    blocks, factor >= 3): the full blocks' and the partial blocks' components."""
+    win = (slice(max(0, bj - r), bj + r + 1), slice(max(0, bi - r), bi + r + 1))
+    full = block_node[win].ravel()
+    p = part_index[win].ravel()
+    pn = part_nodes[p[p >= 0]].ravel()
+    return np.concatenate([full[full >= 0], pn[pn >= 0]])
+
+
+def _edge_ring(ua, ub, n: int, node: int, rings: int, local) -> np.ndarray:
+    """`_ring` of `node` (itself and the nodes within `rings` hops, sorted, unique) from the
+    undirected edge list (ua, ub) of n nodes: only the edges at the nodes `local` are
+    searched, which must hold every node within `rings` - 1 hops of `node`."""
+    flag = np.zeros(n, bool)
+    flag[local] = True
+    sel = np.flatnonzero(flag[ua] | flag[ub])
+    la, lb = ua[sel], ub[sel]
+    out = np.array([node], np.int64)
+    for _ in range(rings):
+        out = unique_ints(np.concatenate([out, lb[np.isin(la, out)], la[np.isin(lb, out)]]))
+    return out
+
+
 def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int = 2,
              metric: str = 'octile', rings: int = 2) -> GeodesicField:
     """Travel distances from cell `start_ij` = (i, j) over the 8-connected `traversable` mask
@@ -393,31 +417,50 @@ def geodesic(traversable: np.ndarray, start_ij, resolution_m: float, factor: int
         side, diag = np.maximum(_dist(step[:, 0], step[:, 1], metric) * resolution_m, 1e-9)
         nf = int(sum(n_full))
         ns = n_full[0] + n_full[1]
+        # the virtual source n (see below) joins the nodes within `rings` hops of the start's
+        # node; found from the edges at the nodes of the blocks within `rings` blocks of the
+        # start's block (edges join 8-neighbouring blocks only), before the CSR is built,
+        # so that its row is part of the one COO -> CSR (no copy of the edge arrays)
+        nb = _edge_ring(ua, ub, n, sn, rings,
+                        _block_window_nodes(ids, part_index, part_nodes, sj // f, si // f,
+                                            rings))
+        sw = np.maximum(_dist(uv[nb, 0] - si - 0.5, uv[nb, 1] - sj - 0.5, metric)
+                        * resolution_m, 1e-9)
         e = ua.size
-        # both directions of every edge: rows (ua, ub), columns (ub, ua), lengths twice
-        i32 = np.int32 if n < 2 ** 31 - 1 else np.int64
-        rows, cols, wgt = np.empty(2 * e, i32), np.empty(2 * e, i32), np.empty(2 * e)
-        rows[:e] = cols[e:] = ua
-        rows[e:] = cols[:e] = ub
+        # both directions of every edge: rows (ua, ub), columns (ub, ua), lengths twice;
+        # then the virtual source's row
+        i32 = np.int32 if n + 1 < 2 ** 31 - 1 else np.int64
+        m = 2 * e + nb.size
+        rows, cols, wgt = np.empty(m, i32), np.empty(m, i32), np.empty(m)
+        rows[:e] = cols[e:2 * e] = ua
+        rows[e:2 * e] = cols[:e] = ub
+        rows[2 * e:], cols[2 * e:] = n, nb
         wgt[:ns] = side
         wgt[ns:nf] = diag
         wgt[nf:e] = weight(ua[nf:], ub[nf:])
-        wgt[e:] = wgt[:e]
-        # the symmetric CSR by scipy's counting sort (COO -> CSR). The edges are unique by
+        wgt[e:2 * e] = wgt[:e]
+        wgt[2 * e:] = sw
+        # the CSR by scipy's counting sort (COO -> CSR). The entries are unique by
         # construction: the COO is declared canonical, which skips the duplicate summing
         # and its sort of each row's columns (Dijkstra's distances and `_ring` do not
         # depend on the order of a row's columns)
-        coo = sparse.coo_matrix((wgt, (rows, cols)), shape=(n, n))
+        coo = sparse.coo_matrix((wgt, (rows, cols)), shape=(n + 1, n + 1))
         coo.has_canonical_format = True
-        g0 = coo.tocsr()
-    # virtual source n: joined to the start's node and its neighbours by straight segments
-    nb = _ring(g0, sn, rings)
-    sw = np.maximum(_dist(uv[nb, 0] - si - 0.5, uv[nb, 1] - sj - 0.5, metric) * resolution_m,
-                    1e-9)
-    g = sparse.csr_matrix(
-        (np.concatenate([g0.data, sw]),
-         np.concatenate([g0.indices, nb]),
-         np.concatenate([g0.indptr, [g0.indptr[-1] + nb.size]])), shape=(n + 1, n + 1))
+        g = coo.tocsr()
+        # the symmetric node graph: the first n rows (the virtual source's row is last),
+        # sharing g's arrays
+        g0 = sparse.csr_matrix((g.data[:2 * e], g.indices[:2 * e], g.indptr[:n + 1]),
+                               shape=(n, n))
+    else:
+        # virtual source n: joined to the start's node and its neighbours by straight
+        # segments
+        nb = _ring(g0, sn, rings)
+        sw = np.maximum(_dist(uv[nb, 0] - si - 0.5, uv[nb, 1] - sj - 0.5, metric)
+                        * resolution_m, 1e-9)
+        g = sparse.csr_matrix(
+            (np.concatenate([g0.data, sw]),
+             np.concatenate([g0.indices, nb]),
+             np.concatenate([g0.indptr, [g0.indptr[-1] + nb.size]])), shape=(n + 1, n + 1))
     # one source as a list with min_only: the same distances, a cheaper code path
     dist = csgraph.dijkstra(g, directed=True, indices=[n], min_only=True)[:n]
     return GeodesicField(factor=f, resolution_m=float(resolution_m), metric=metric,
