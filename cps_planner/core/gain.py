@@ -168,10 +168,15 @@ def _groups(src: np.ndarray, m: int, shape) -> list:
     (far-apart candidates on a large map get their own windows, so the cost follows the
     candidates, not the map)."""
     sh, sw = shape
+    src = np.asarray(src, dtype=np.int64)
+    # each candidate's own window (clipped to the grid) and its area, all at once
+    lo = np.maximum(0, src - m)
+    hi = np.minimum([sw, sh], src + m + 1)
+    own = (hi[:, 0] - lo[:, 0]) * (hi[:, 1] - lo[:, 1])
 
     def box(ix):
-        i0, j0 = np.maximum(0, src[ix].min(axis=0) - m)
-        i1, j1 = np.minimum([sw, sh], src[ix].max(axis=0) + m + 1)
+        i0, j0 = lo[ix].min(axis=0)
+        i1, j1 = hi[ix].max(axis=0)
         return int(i0), int(j0), int(i1), int(j1)
 
     def area(b):
@@ -181,7 +186,7 @@ def _groups(src: np.ndarray, m: int, shape) -> list:
     while todo:
         ix = todo.pop()
         b = box(ix)
-        if ix.size == 1 or area(b) <= sum(area(box(ix[k:k + 1])) for k in range(ix.size)):
+        if ix.size == 1 or area(b) <= int(own[ix].sum()):
             out.append(ix)
             continue
         axis = 0 if b[2] - b[0] >= b[3] - b[1] else 1
