@@ -270,11 +270,12 @@ def _labelled_blocks(t: np.ndarray, f: int):
     part = (cnt > 0) & ~full
     fj, fi = nonzero2(full)
     n_full = fj.size
-    block_node = np.full((hb, wb), -1, np.int64)
-    block_node[fj, fi] = np.arange(n_full)
+    # int32 node ids (as `GeodesicField.ids`): half the memory traffic of the edge arrays
+    block_node = np.full((hb, wb), -1, np.int32)
+    block_node[fj, fi] = np.arange(n_full, dtype=np.int32)
     pj, pi = nonzero2(part)
-    part_index = np.full((hb, wb), -1, np.int64)
-    part_index[pj, pi] = np.arange(pj.size)
+    part_index = np.full((hb, wb), -1, np.int32)
+    part_index[pj, pi] = np.arange(pj.size, dtype=np.int32)
     # the partial blocks' cells as a (P, f, f) stack, labelled plane by plane
     if (hb * f, wb * f) != (h, w):
         tp = np.zeros((hb * f, wb * f), bool)
@@ -343,9 +344,17 @@ def _labelled_blocks(t: np.ndarray, f: int):
     a, b = np.concatenate(pa), np.concatenate(pb)
     ok = (a >= 0) & (b >= 0)
     a, b = a[ok], b[ok]
-    key = unique_ints(np.minimum(a, b) * n + np.maximum(a, b))
-    return (block_node, part_index, part_nodes, uv, np.concatenate(fa + [key // n]),
-            np.concatenate(fb + [key % n]), [x.size for x in fa])
+    key = unique_ints(np.minimum(a, b).astype(np.int64) * n + np.maximum(a, b))
+    # the edge lists written once into int32 arrays (no int64 concatenation)
+    sizes = [x.size for x in fa]
+    ua, ub = np.empty(sum(sizes) + key.size, np.int32), np.empty(sum(sizes) + key.size, np.int32)
+    o = 0
+    for x, y in zip(fa, fb):
+        ua[o:o + x.size], ub[o:o + x.size] = x, y
+        o += x.size
+    ua[o:] = key // n
+    ub[o:] = key % n
+    return block_node, part_index, part_nodes, uv, ua, ub, sizes
 
 
 def _block_window_nodes(block_node, part_index, part_nodes, bj: int, bi: int, r: int):
