@@ -253,9 +253,20 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     s_ij = np.stack([ii[pick], jj[pick]], axis=1)
     bj, bi = np.divmod(fidx[kept], border.shape[1])
     tree = cKDTree(np.stack([bi, bj], axis=1).astype(float))
-    dist, idx = tree.query(s_ij.astype(float), k=1, distance_upper_bound=band_cells)
-    ok = dist < band_cells
-    s_ij, idx = s_ij[ok][:p.n_samples], idx[ok][:p.n_samples]
+    # the first n_samples samples within the band are kept: queried in chunks, the
+    # first one a quarter larger than needed, until enough are in (a sample's nearest
+    # border cell does not depend on the others)
+    q = s_ij.astype(float)
+    oks, idxs, done, n_ok = [], [], 0, 0
+    while done < m and n_ok < p.n_samples:
+        step = (p.n_samples - n_ok) * 5 // 4 + 16
+        dist, idx = tree.query(q[done:done + step], k=1, distance_upper_bound=band_cells)
+        oks.append(dist < band_cells)
+        idxs.append(idx)
+        n_ok += int(oks[-1].sum())
+        done += step
+    ok = np.concatenate(oks)
+    s_ij, idx = s_ij[:ok.size][ok][:p.n_samples], np.concatenate(idxs)[ok][:p.n_samples]
     if s_ij.shape[0] == 0:
         return result()
     frag = unique_ints(flab[kept][idx])
