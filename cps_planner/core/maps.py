@@ -173,9 +173,12 @@ def dilate_axis(m: np.ndarray, r: int, axis: int, out: np.ndarray | None = None,
     while cur < width:
         step = min(cur, width - cur)
         nxt = bufs[nxt_i]
-        np.copyto(nxt, win)
-        if step < n:
-            nxt[sl(None, n - step)] |= win[sl(step, None)]
+        if step < n:       # one fused pass: nxt[k] = win[k] | win[k + step], tail copied
+            np.logical_or(win[sl(None, n - step)], win[sl(step, None)],
+                          out=nxt[sl(None, n - step)])
+            nxt[sl(n - step, None)] = win[sl(n - step, None)]
+        else:
+            np.copyto(nxt, win)
         win, cur, nxt_i = nxt, cur + step, 1 - nxt_i
     # shift by r into the other buffer: out[k] = win[k - r]
     res = bufs[nxt_i]
