@@ -33,25 +33,36 @@ def rays_for_range(max_range_cells: float, spacing_cells: float = 0.7) -> int:
     return int(max(16, np.ceil(TWO_PI * max_range_cells / spacing_cells)))
 
 
-def _runs(m: np.ndarray, axis: int):
+def _rows_cols(flat: np.ndarray, w: int):
+    """(rows, cols) of flat indices into rows of width `w` (`np.divmod` as a floor division
+    and a product, half its cost)."""
+    rows = flat // w
+    return rows, flat - rows * w
+
+
+def _runs(m: np.ndarray, axis: int, scratch: np.ndarray | None = None):
     """(line, start, end) of the runs of True along `axis` of the 2-D `m` (end exclusive;
     `line` indexes the other axis), sorted by line then start: each run's first and last
     cells are the True cells whose predecessor / successor along the axis is False (sparse
-    masks, no transposed copy)."""
-    first = np.empty_like(m)
-    last = np.empty_like(m)
+    masks, no transposed copy). `scratch`: a flat bool buffer of at least m.size cells,
+    used for both the first- and the last-cell masks (fresh arrays cost page faults)."""
+    buf = np.empty(m.size, bool) if scratch is None else scratch
+    t = buf[:m.size].reshape(m.shape)
     if axis == 1:                       # a > b on booleans: a and not b, in one pass
-        first[:, 0], last[:, -1] = m[:, 0], m[:, -1]
-        np.greater(m[:, 1:], m[:, :-1], out=first[:, 1:])
-        np.greater(m[:, :-1], m[:, 1:], out=last[:, :-1])
-    else:
-        first[0], last[-1] = m[0], m[-1]
-        np.greater(m[1:], m[:-1], out=first[1:])
-        np.greater(m[:-1], m[1:], out=last[:-1])
-    fj, fi = np.divmod(np.flatnonzero(first), m.shape[1])
-    lj, li = np.divmod(np.flatnonzero(last), m.shape[1])
-    if axis == 1:           # raster order pairs each row's k-th first cell with its k-th last
+        t[:, 0] = m[:, 0]
+        np.greater(m[:, 1:], m[:, :-1], out=t[:, 1:])
+        fj, fi = _rows_cols(np.flatnonzero(t), m.shape[1])
+        t[:, -1] = m[:, -1]
+        np.greater(m[:, :-1], m[:, 1:], out=t[:, :-1])
+        lj, li = _rows_cols(np.flatnonzero(t), m.shape[1])
+        # raster order pairs each row's k-th first cell with its k-th last
         return fj, fi, li + 1
+    t[0] = m[0]
+    np.greater(m[1:], m[:-1], out=t[1:])
+    fj, fi = _rows_cols(np.flatnonzero(t), m.shape[1])
+    t[-1] = m[-1]
+    np.greater(m[:-1], m[1:], out=t[:-1])
+    lj, li = _rows_cols(np.flatnonzero(t), m.shape[1])
     o1, o2 = np.lexsort((fj, fi)), np.lexsort((lj, li))
     return fi[o1], fj[o1], lj[o2] + 1
 
@@ -64,8 +75,9 @@ def wall_segments(blocked: np.ndarray, merge: bool = True) -> np.ndarray:
     ve = b[1:-1, :-1] != b[1:-1, 1:]     # (h, w+1): edge at u = i, rows v .. v+1
     he = b[:-1, 1:-1] != b[1:, 1:-1]     # (h+1, w): edge at v = j, columns u .. u+1
     if merge:
-        vu, vs, vend = _runs(ve, 0)      # runs along v on line u
-        hv, hs, hend = _runs(he, 1)      # runs along u on line v
+        scratch = b.ravel()[:max(ve.size, he.size)]   # b is not needed any more
+        vu, vs, vend = _runs(ve, 0, scratch)   # runs along v on line u
+        hv, hs, hend = _runs(he, 1, scratch)   # runs along u on line v
     else:
         vs, vu = np.divmod(np.flatnonzero(ve), ve.shape[1])
         vend = vs + 1
