@@ -35,7 +35,7 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from cps_msgs_py.errors import FieldError
-from cps_planner.core.maps import nonzero2, unique_ints
+from cps_planner.core.maps import in_sorted, nonzero2, unique_ints
 
 
 class GeodesicError(FieldError):
@@ -131,7 +131,7 @@ class GeodesicField:
             best = np.full(k.size, np.inf)
             np.minimum.at(best, owner, self.dist_m[cand] + seg * res)
             # the start joins the nodes of its own neighbourhood by straight segments too
-            joined = np.isin(nodes[k], near_start)
+            joined = in_sorted(nodes[k], near_start)
             direct = _dist(pu - self.start_uv[0], pv - self.start_uv[1], self.metric) * res
             out[k] = np.where(joined, np.minimum(best, direct), best)
         return out
@@ -377,7 +377,7 @@ def _edge_ring(ua, ub, n: int, node: int, rings: int, local) -> np.ndarray:
     la, lb = ua[sel], ub[sel]
     out = np.array([node], np.int64)
     for _ in range(rings):
-        out = unique_ints(np.concatenate([out, lb[np.isin(la, out)], la[np.isin(lb, out)]]))
+        out = unique_ints(np.concatenate([out, lb[in_sorted(la, out)], la[in_sorted(lb, out)]]))
     return out
 
 

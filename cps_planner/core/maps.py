@@ -78,6 +78,17 @@ def unique_ints(a) -> np.ndarray:
     return k[keep]
 
 
+def in_sorted(a, table: np.ndarray) -> np.ndarray:
+    """`np.isin(a, table)` for a sorted, duplicate-free integer `table` (as `unique_ints`
+    gives): one binary search per value, without `np.isin`'s fixed cost (about 0.1 ms,
+    which dominates for a few hundred values)."""
+    a = np.asarray(a)
+    if table.size == 0:
+        return np.zeros(a.shape, bool)
+    pos = np.minimum(np.searchsorted(table, a), table.size - 1)
+    return table[pos] == a
+
+
 def world_to_uv(grid, xy) -> np.ndarray:
     """World (N, 2) metres -> continuous cell coordinates (u, v) (N, 2) of `grid`."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)
