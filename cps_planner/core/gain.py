@@ -95,23 +95,46 @@ def _bin_template(range_cells: float, n_rays: int, stride: int):
     return dj[order], di[order], key, starts
 
 
-def block_sums(mask: np.ndarray, s: int, pad=((0, 0), (0, 0))) -> np.ndarray:
-    """out[j, i] = number of True cells of `mask` in [j, j+s) x [i, i+s) (zero beyond), of
-    `mask` padded by `pad` ((top, bottom), (left, right)) zero cells: separable, s - 1 row
-    and s - 1 column additions on one padded copy and one scratch array (uint8)."""
-    (t, b), (l, r) = pad
-    h, w = np.shape(mask)
-    ph, pw = h + t + b, w + l + r
-    out = np.zeros((ph, pw), np.uint8)
-    out[t:t + h, l:l + w] = mask
+def _sums_in_place(out: np.ndarray, s: int) -> np.ndarray:
+    """`out` (uint8) replaced by its s x s block sums out[j, i] = sum over [j, j+s) x
+    [i, i+s) (zero beyond): s - 1 row and s - 1 column additions, the first of each
+    written straight into its destination (one scratch array, no copies)."""
+    ph, pw = out.shape
     if s == 1:
         return out
-    tmp = out.copy()                   # tmp: sums along rows of the s cells [i, i + s)
-    for dx in range(1, min(s, pw)):
+    tmp = np.empty_like(out)           # sums along rows of the s cells [i, i + s)
+    if pw >= 2:
+        np.add(out[:, :-1], out[:, 1:], out=tmp[:, :-1])
+        tmp[:, -1] = out[:, -1]
+    else:
+        np.copyto(tmp, out)
+    for dx in range(2, min(s, pw)):
         tmp[:, :pw - dx] += out[:, dx:]
-    np.copyto(out, tmp)
-    for dy in range(1, min(s, ph)):
+    if ph >= 2:
+        np.add(tmp[:-1], tmp[1:], out=out[:-1])
+        out[-1] = tmp[-1]
+    else:
+        np.copyto(out, tmp)
+    for dy in range(2, min(s, ph)):
         out[:ph - dy] += tmp[dy:]
+    return out
+
+
+def block_sums(mask: np.ndarray, s: int, pad=((0, 0), (0, 0))) -> np.ndarray:
+    """out[j, i] = number of True cells of `mask` in [j, j+s) x [i, i+s) (zero beyond), of
+    `mask` padded by `pad` ((top, bottom), (left, right)) zero cells (uint8). The sums are
+    computed on the mask and the s - 1 padding rows and columns before it only (elsewhere
+    in the padding they are zero), then placed into the zero padded array."""
+    (t, b), (l, r) = pad
+    h, w = np.shape(mask)
+    et, el = min(t, s - 1), min(l, s - 1)
+    part = np.zeros((h + et, w + el), np.uint8)
+    part[et:, el:] = mask
+    _sums_in_place(part, s)
+    if (t, b, l, r) == (et, 0, el, 0):
+        return part
+    out = np.zeros((h + t + b, w + l + r), np.uint8)
+    out[t - et:t + h, l - el:l + w] = part
     return out
 
 
