@@ -13,7 +13,7 @@ few cells from small windows.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, lru_cache
 import math
 
 import numpy as np
@@ -245,6 +245,18 @@ def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
     return out
 
 
+@lru_cache(maxsize=8)
+def _window_offsets(r: int):
+    """(dj, di, distance) of the (2r + 1)^2 offsets of a square window, raster order
+    (read-only, cached per half-size)."""
+    off = np.arange(-r, r + 1)
+    dj, di = (o.ravel() for o in np.meshgrid(off, off, indexing='ij'))
+    d = np.hypot(di, dj)
+    for a in (dj, di, d):
+        a.flags.writeable = False
+    return dj, di, d
+
+
 @dataclass(eq=False)
 class MapAnalysis:
     """Derived layers of one grid. Arrays are (height, width) of `grid`, which is the input
@@ -297,14 +309,14 @@ class MapAnalysis:
         out = np.full(i.shape, np.inf)
         todo = np.arange(i.size)
         r = max(1, int(math.ceil(window_m / res)))
+        flat_obstacle = np.ascontiguousarray(self.obstacle).ravel()
         while todo.size:
-            off = np.arange(-r, r + 1)
-            dj, di = (o.ravel() for o in np.meshgrid(off, off, indexing='ij'))
-            d = np.hypot(di, dj)
+            dj, di, d = _window_offsets(r)
             jj = j[todo, None] + dj[None, :]
             ii = i[todo, None] + di[None, :]
             ok = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
-            win = self.obstacle[np.clip(jj, 0, h - 1), np.clip(ii, 0, w - 1)] & ok
+            # one flat gather (cheaper than a 2-D fancy index)
+            win = flat_obstacle[np.clip(jj, 0, h - 1) * w + np.clip(ii, 0, w - 1)] & ok
             dmin = np.where(win, d[None, :], np.inf).min(axis=1)
             found = dmin <= r  # within the inscribed disc: nothing outside can be nearer
             out[todo[found]] = np.maximum(dmin[found] * res - 0.5 * res, 0.0)
