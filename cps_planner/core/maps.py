@@ -153,6 +153,32 @@ def _slices(ndim: int, axis: int, lo, hi) -> tuple:
     return tuple(s)
 
 
+def _or_shifts(out: np.ndarray, m: np.ndarray, r: int, axis: int, first: bool):
+    """out (|)= OR of `m` shifted by -r .. r along `axis` (nothing beyond the ends; `out`
+    must not be `m`): with `first` `out` is overwritten, the first shift written by one
+    fused OR (no copy); else ORed into `out` in place."""
+    n = m.shape[axis]
+
+    def sl(lo, hi):
+        return _slices(m.ndim, axis, lo, hi)
+
+    k0 = 1
+    if first:
+        if r >= 1 and n > 1:
+            np.logical_or(m[sl(1, None)], m[sl(None, n - 1)], out=out[sl(1, None)])
+            out[sl(None, 1)] = m[sl(None, 1)]
+            out[sl(None, n - 1)] |= m[sl(1, None)]
+            k0 = 2
+        else:
+            np.copyto(out, m)
+    else:
+        out |= m
+    for k in range(k0, min(r, n - 1) + 1):
+        out[sl(k, None)] |= m[sl(None, n - k)]
+        out[sl(None, n - k)] |= m[sl(k, None)]
+    return out
+
+
 def dilate_axis(m: np.ndarray, r: int, axis: int, out: np.ndarray | None = None,
                 scratch: np.ndarray | None = None) -> np.ndarray:
     """OR over the centred window [k - r, k + r] along `axis` (nothing beyond the ends),
@@ -173,10 +199,7 @@ def dilate_axis(m: np.ndarray, r: int, axis: int, out: np.ndarray | None = None,
         return _slices(m.ndim, axis, lo, hi)
 
     if r <= 4:
-        np.copyto(out, m)
-        for k in range(1, min(r, n - 1) + 1):
-            out[sl(k, None)] |= m[sl(None, n - k)]
-            out[sl(None, n - k)] |= m[sl(k, None)]
+        _or_shifts(out, m, r, axis, first=True)
         return out
     width = 2 * r + 1
     bufs = [out, np.empty_like(m) if scratch is None else scratch]
@@ -231,17 +254,25 @@ def disc_dilation(mask: np.ndarray, d2_limit: int) -> np.ndarray:
     inside = (a[:, None] ** 2 + a[None, :] ** 2) < d2_limit   # [a, b]
     # half height b(a) of the disc column at horizontal offset a (inside[a, 0] is True)
     b = r - np.argmax(inside[:, ::-1], axis=1)
-    out = np.zeros(mask.shape, dtype=bool)
-    box = np.empty_like(mask)
+    out = np.empty_like(mask)
+    box = None
     col_bufs = [np.empty_like(mask), np.empty_like(mask)]
     cols, done = mask, 0
-    for bb in np.unique(b)[::-1]:              # tallest box first: narrowest columns
+    for q, bb in enumerate(np.unique(b)[::-1]):   # tallest box first: narrowest columns
         aa = int(a[b == bb].max())  # widest column offset with that half height
         if aa > done:
             dst = col_bufs[1] if cols is col_bufs[0] else col_bufs[0]
             cols = dilate_axis(cols, aa - done, 1, out=dst)
         done = aa
-        out |= dilate_axis(cols, int(bb), 0, out=box) if bb > 0 else cols
+        if bb <= 4:     # the box's row dilation ORed straight into `out`
+            _or_shifts(out, cols, int(bb), 0, first=q == 0)
+        else:
+            box = np.empty_like(mask) if box is None else box
+            dilate_axis(cols, int(bb), 0, out=box)
+            if q == 0:
+                np.copyto(out, box)
+            else:
+                out |= box
     return out
 
 
