@@ -244,13 +244,14 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     else:
         flat = square_band(fidx[kept], border.shape, r)
         flat = flat[reachable.ravel()[flat]]
-    jj, ii = np.divmod(flat, border.shape[1])
-    if ii.size == 0:
+    if flat.size == 0:
         return result()
     rng = np.random.default_rng(seed)
-    m = min(ii.size, 2 * p.n_samples)
-    pick = rng.choice(ii.size, size=m, replace=False) if m < ii.size else rng.permutation(m)
-    s_ij = np.stack([ii[pick], jj[pick]], axis=1)
+    m = min(flat.size, 2 * p.n_samples)
+    pick = rng.choice(flat.size, size=m, replace=False) if m < flat.size else \
+        rng.permutation(m)
+    jj, ii = np.divmod(flat[pick], border.shape[1])     # the picked cells only
+    s_ij = np.stack([ii, jj], axis=1)
     bj, bi = np.divmod(fidx[kept], border.shape[1])
     tree = cKDTree(np.stack([bi, bj], axis=1).astype(float))
     # the first n_samples samples within the band are kept: queried in chunks, the
