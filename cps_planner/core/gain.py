@@ -246,16 +246,22 @@ def expected_new_cells(analysis: MapAnalysis, cells_ij, params: GainParams | Non
         i1 = min(sw, int(src[ix, 0].max()) + m + 1)
         j1 = min(sh, int(src[ix, 1].max()) + m + 1)
         corner = corner or (i0, j0)
-        # outside the analysed crop every cell is unknown and free for the rays
-        blocked = np.zeros((j1 - j0, i1 - i0), bool)
-        unknown = np.ones((j1 - j0, i1 - i0), bool)
         a0, a1 = max(i0, ci0), min(i1, ci0 + aw)
         b0, b1 = max(j0, cj0), min(j1, cj0 + ah)
-        if a1 > a0 and b1 > b0:
-            win = (slice(b0 - j0, b1 - j0), slice(a0 - i0, a1 - i0))
-            crop = (slice(b0 - cj0, b1 - cj0), slice(a0 - ci0, a1 - ci0))
-            blocked[win] = analysis.occupied[crop]
-            unknown[win] = analysis.unknown[crop]
+        if (a0, a1, b0, b1) == (i0, i1, j0, j1):
+            # the window lies inside the analysed crop: its masks as they are (views, only
+            # read by the count)
+            crop = (slice(j0 - cj0, j1 - cj0), slice(i0 - ci0, i1 - ci0))
+            blocked, unknown = analysis.occupied[crop], analysis.unknown[crop]
+        else:
+            # outside the analysed crop every cell is unknown and free for the rays
+            blocked = np.zeros((j1 - j0, i1 - i0), bool)
+            unknown = np.ones((j1 - j0, i1 - i0), bool)
+            if a1 > a0 and b1 > b0:
+                win = (slice(b0 - j0, b1 - j0), slice(a0 - i0, a1 - i0))
+                crop = (slice(b0 - cj0, b1 - cj0), slice(a0 - ci0, a1 - ci0))
+                blocked[win] = analysis.occupied[crop]
+                unknown[win] = analysis.unknown[crop]
         counts[ix], ranges[ix], _ = count_visible(
             blocked, unknown, src[ix] - np.array([i0, j0]), rc, p.stride, n_rays,
             p.ray_spacing_cells)
