@@ -529,16 +529,16 @@ class SafePathPlanner:
             grow = rm.piece_open[rm.piece[joined[0]]].any() and \
                 rm.piece_open[rm.piece[joined[1]]].any()
             return None, bool(grow)
-        # the roadmap plus the start (node v) and goal (v + 1) edges, only when they can meet
-        base = rm.coo
-        r = [base.row]
-        c = [base.col]
-        for node, near in ((v, joined[0]), (v + 1, joined[1])):
-            r += [np.full(near.size, node), near]
-            c += [near, np.full(near.size, node)]
-        w = [base.data, weights[0], weights[0], weights[1], weights[1]]
-        mat = sparse.coo_matrix((np.concatenate(w), (np.concatenate(r), np.concatenate(c))),
-                                shape=(v + 2, v + 2)).tocsr()
+        # the roadmap plus the start (node v) and goal (v + 1) edges, only when they can meet:
+        # two rows appended to the roadmap's CSR, one direction each (an undirected search
+        # uses every edge both ways)
+        base = rm.matrix
+        n0, n1 = joined[0].size, joined[1].size
+        end = base.indptr[-1]
+        mat = sparse.csr_matrix(
+            (np.concatenate([base.data, weights[0], weights[1]]),
+             np.concatenate([base.indices, joined[0], joined[1]]),
+             np.concatenate([base.indptr, [end + n0, end + n0 + n1]])), shape=(v + 2, v + 2))
         dist, pred = csgraph.dijkstra(mat, directed=False, indices=v, return_predecessors=True)
         if not np.isfinite(dist[v + 1]):
             return None, True
