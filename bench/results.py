@@ -856,17 +856,16 @@ the others failed (5 retries in a row, listed below) or hit the {{max_scans}}-sc
 {{table_maps_default}}
 
 `willow_office` does not reach coverage 0.99. Its coverage denominator is the free space a
-0.3 m robot can reach in the truth, and 8 % of it lies behind passages that a 0.30 m robot
-fits through but a 0.35 m one does not (reachable area at 0.35 m: 0.918 of that at 0.30 m;
-`rmf_clinic` 0.998, the other maps >= 0.998). On a scanned map such a door is narrower:
-walls land a cell thick. Measured on the final map of `cps-campaign --world willow_office`
-(seed 1, DDS, this version: coverage 0.884), the 6,889 reachable cells never observed form
-88 regions, and all 1,202 cells bordering them are free in the map but none is traversable
-(clearance < 0.3 m): room interiors seen only as a wedge through a door the parent cannot
-stand in, while every candidate with a view into the room lies in the corridor. The mapper
-keeps the doors the team drove through open (traversed space); these are doors it never
-drove through. Campaigns that hit the {{max_scans}}-scan guard on this map were still
-gaining coverage there (a few tenths of a percent per scan), not repeating a target.
+0.3 m robot can reach in the truth. 5.7 % of it (3,393 cells, more than a cell from the area a
+0.35 m robot reaches) lies behind passages that a 0.30 m robot fits through and a 0.35 m one
+does not. On a scanned map such a door is often a cell narrower, and closed. Pose error is
+not the main limit: `bench/exact_localization.py` runs seed 1 with a near-exact total
+station (final parent error < 1 mm) and ends at 0.901 (hit depth 0) and 0.927 (2 cm). With
+2 cm, 1,491 of the 4,328 unobserved reachable cells lie behind those passages. The other
+2,837 are rooms and corridor ends that the planner did not reach under the CPS constraints:
+in 1–1.5 m corridors and 0.6 m doors, children that both stations see stand nearly in line
+with them. Campaigns that hit the {{max_scans}}-scan guard on this map were still gaining
+coverage there (a few tenths of a percent per scan), not repeating a target.
 
 ## Campaigns that did not finish ({{n_failed}})
 
