@@ -21,7 +21,8 @@ fragments than the cap, and one centroid for several fragments may see nothing n
 When fewer than `min_candidates` candidates are eligible with the cap reached, the finer
 clustering's other candidates are added as *reserve* candidates (`ParentPlan.reserve`),
 ranked after the first clustering's: the child half tries them only when none of those can be
-reached with the CPS constraints.
+reached with the configured CPS constraints, and before it relaxes those constraints
+(`CpsPlanner._subgoal_planners`) on the first clustering's candidates.
 Candidates within `rescan_radius_m` of a station scanned before (`scanned_xy`) are not
 eligible: in a static world a second scan from there sees what the first saw, whatever S
 (a 2D estimate) expects - without this a campaign can scan one spot for ever.
@@ -293,7 +294,8 @@ class ParentPlanner:
         elif finer and int(terms['eligible'].sum()) < p.min_candidates:
             # few eligible targets at the cap: if none of them can be reached with the CPS
             # constraints the campaign would end, while a finer clustering of the same
-            # border offers others; they are ranked after the first clustering's
+            # border offers others; they are ranked after the first clustering's (and so
+            # tried before the child half relaxes its constraints on those)
             fr2 = find_frontier(ana, reach, replace(p.frontier, k_max=p.final_k_max),
                                 int(seed))
             lap('frontier_reserve')
