@@ -53,8 +53,9 @@ EXPERIMENTS = ('parent', 'child', 'children', 'maps')
 COVERAGE_DONE = 0.99
 # A guard, not a budget: a planner that re-chooses a target whose scan never shows the
 # expected cells would scan forever (seen with nearest_frontier on nav2_warehouse). No
-# campaign that ends by itself needed more than 131 scans, so the cap changes no other one.
-MAX_SCANS = 150
+# campaign that ends by itself needed more than 176 scans (willow_office), so the cap changes
+# no other one (150 stopped 16 willow_office campaigns that were still gaining).
+MAX_SCANS = 250
 PAPER = {'max_gain_scans': 18, 'max_gain_subgoal_scans': (10, 12, 16, 18),
          'min_travel_scans': 23}
 
