@@ -176,6 +176,16 @@ def timing_msg(node, name: str, stages: dict, plan_stamp_ns: int) -> DiagnosticA
 class _MapInput:
     """Latest map (validated) and estimated poses, shared by both planner nodes."""
 
+    def _pose_array_xy(self, msg, what: str):
+        """(N, 2) x, y of a PoseArray in the map frame, or None (logged, naming `what`) when
+        its header.frame_id is another frame."""
+        if msg.header.frame_id != self.p.map_frame:
+            self.get_logger().error(f'{what} rejected: header.frame_id '
+                                    f'{msg.header.frame_id!r}, expected {self.p.map_frame!r}')
+            return None
+        return np.array([(q.position.x, q.position.y) for q in msg.poses],
+                        dtype=float).reshape(-1, 2)
+
     def _init_inputs(self, robots):
         self.grid = None
         self.map_stamp_ns = None
@@ -233,11 +243,9 @@ class ParentPlannerNode(_MapInput, Node):
                                f'{p.alpha}, beta {p.beta}, range {p.scanner_range_m} m')
 
     def _on_scan_poses(self, msg):
-        if msg.header.frame_id != self.p.map_frame:
-            self.get_logger().error(f'scan poses rejected: header.frame_id '
-                                    f'{msg.header.frame_id!r}, expected {self.p.map_frame!r}')
+        xy = self._pose_array_xy(msg, 'scan poses')
+        if xy is None:
             return
-        xy = np.array([(q.position.x, q.position.y) for q in msg.poses], dtype=float)
         bad = ~np.isfinite(xy).all(axis=1) if len(xy) else np.zeros(0, bool)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
@@ -368,11 +376,9 @@ class ChildPlannerNode(_MapInput, Node):
 
     def _on_blocked(self, msg):
         """/cps/blocked_sight: poses in pairs (station, child position it did not see)."""
-        if msg.header.frame_id != self.p.map_frame:
-            self.get_logger().error(f'blocked sight lines rejected: header.frame_id '
-                                    f'{msg.header.frame_id!r}, expected {self.p.map_frame!r}')
+        xy = self._pose_array_xy(msg, 'blocked sight lines')
+        if xy is None:
             return
-        xy = np.array([(q.position.x, q.position.y) for q in msg.poses], dtype=float)
         if len(xy) % 2:
             self.get_logger().error(f'blocked sight lines rejected: {len(xy)} poses, expected '
                                     'pairs (station, child)')
