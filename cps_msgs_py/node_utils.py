@@ -92,8 +92,14 @@ def spin_guarded(node, executor) -> None:
 
 def run(node_factory, args=None, executor_factory=None):
     """The main() of every node: init, spin (guarded), shut down cleanly on SIGINT/SIGTERM."""
+    import faulthandler
+    import signal
+
     from rclpy.executors import SingleThreadedExecutor
 
+    # SIGUSR1 prints every thread's Python stack: the launcher sends it to a node that does not
+    # exit after SIGINT, before it kills it, so the log says where the node hung.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     rclpy.init(args=args)
     node = None
     try:

@@ -111,6 +111,8 @@ class NodeProcess:
             try:
                 self.proc.wait(timeout=timeout_s)
             except subprocess.TimeoutExpired:
+                self.signal(signal.SIGUSR1)       # the node's stacks into its log first
+                time.sleep(1.0)
                 self.signal(signal.SIGKILL)
                 self.proc.wait(timeout=5)
         if self._log:
