@@ -90,8 +90,39 @@ def spin_guarded(node, executor) -> None:
                 f'callback failed, node continues: {e!r}\n{traceback.format_exc()}')
 
 
+TEARDOWN_TIMEOUT_S = 8.0
+TEARDOWN_HUNG = 'middleware teardown hung'   # the log line's marker (tests look for it)
+
+
+def guard_teardown(name: str, timeout_s: float = TEARDOWN_TIMEOUT_S):
+    """Arm a daemon timer for the middleware's teardown (destroy_node, shutdown), which
+    runs after the node's own `close()` has put its data away. Should it not return within
+    `timeout_s` - Fast DDS can block there, e.g. after a peer process was SIGKILLed - the
+    timer prints an error with every thread's stack and ends the process with code 0: the
+    node's work ended cleanly, and a launcher waiting for it would otherwise kill it.
+    Returns the timer (cancel it when the teardown returned)."""
+    import faulthandler
+    import os
+    import sys
+    import threading
+
+    def fire():
+        sys.stderr.write(f'[ERROR] [{name}]: {TEARDOWN_HUNG}: destroy_node/shutdown did not '
+                         f'return within {timeout_s:.0f} s after close(); stacks follow, the '
+                         'process exits now (code 0)\n')
+        sys.stderr.flush()
+        faulthandler.dump_traceback(all_threads=True)
+        os._exit(0)
+
+    t = threading.Timer(timeout_s, fire)
+    t.daemon = True
+    t.start()
+    return t
+
+
 def run(node_factory, args=None, executor_factory=None):
-    """The main() of every node: init, spin (guarded), shut down cleanly on SIGINT/SIGTERM."""
+    """The main() of every node: init, spin (guarded), shut down cleanly on SIGINT/SIGTERM.
+    The middleware teardown after `close()` is guarded by `guard_teardown`."""
     import faulthandler
     import signal
 
@@ -116,6 +147,9 @@ def run(node_factory, args=None, executor_factory=None):
                     close()
                 except Exception as e:  # a failing close must not hide the shutdown
                     node.get_logger().error(f'close failed: {e!r}')
+        guard = guard_teardown(node.get_name() if node is not None else 'node')
+        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+        guard.cancel()
     return 0

@@ -9,11 +9,13 @@ from pathlib import Path
 import signal
 import threading
 import time
+import warnings
 
 import domain_coordinator
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 
+from cps_msgs_py.node_utils import TEARDOWN_HUNG
 from cps_planner.launcher import NodeProcess, NodeSpec, ros_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -147,6 +149,9 @@ class Nodes:
         for p in self.procs:
             p.signal(signal.SIGINT)
         codes = {p.spec.name: p.stop(timeout_s=15, interrupt=False) for p in self.procs}
+        for p in self.procs:        # exited by the teardown guard: code 0, but said aloud
+            if TEARDOWN_HUNG in p.log_text():
+                warnings.warn(f'{p.spec.name}: {TEARDOWN_HUNG} (its log: {p.log_path})')
         if check:
             bad = {k: v for k, v in codes.items() if v != 0}
             logs = '\n'.join(f'--- {p.spec.name}\n{p.log_text()[-3000:]}' for p in self.procs

@@ -8,11 +8,15 @@ parent planner's under `parent_planner_node:`, the child planner's under `child_
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
-from cps_msgs_py.node_utils import spin_guarded
+import faulthandler
+import signal
+
+from cps_msgs_py.node_utils import guard_teardown, spin_guarded
 from cps_planner.nodes.planners import ChildPlannerNode, ParentPlannerNode
 
 
 def main(args=None):
+    faulthandler.register(signal.SIGUSR1, all_threads=True)    # as every node (node_utils.run)
     rclpy.init(args=args)
     nodes = []
     try:
@@ -24,9 +28,11 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        guard = guard_teardown('planner_node')
         for n in nodes:
             n.destroy_node()
         rclpy.try_shutdown()
+        guard.cancel()
     return 0
 
 

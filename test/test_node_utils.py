@@ -1,0 +1,44 @@
+"""The shutdown guard every node's main() arms after its own close(): a middleware teardown
+that hangs ends the process (code 0) with an error line and every thread's stack; one that
+returns cancels the guard. Real subprocesses, real timers."""
+from pathlib import Path
+import subprocess
+import sys
+import time
+
+from cps_msgs_py.node_utils import TEARDOWN_HUNG
+
+ROOT = Path(__file__).resolve().parents[1]
+
+SCRIPT = '''
+import sys, time
+from cps_msgs_py.node_utils import guard_teardown
+g = guard_teardown('demo_node', timeout_s=0.5)
+def stuck_in_teardown():
+    time.sleep(float(sys.argv[1]))
+stuck_in_teardown()
+g.cancel()
+time.sleep(1.0)       # longer than the guard: it must not fire once cancelled
+sys.exit(3)
+'''
+
+
+def _run(hang_s: float):
+    t0 = time.monotonic()
+    p = subprocess.run([sys.executable, '-c', SCRIPT, str(hang_s)], capture_output=True,
+                       text=True, timeout=30, cwd=ROOT)
+    return p, time.monotonic() - t0
+
+
+def test_a_hung_teardown_ends_the_process_with_its_stacks():
+    p, wall = _run(20.0)
+    assert p.returncode == 0
+    assert wall < 10.0                              # not the 20 s the teardown would take
+    assert TEARDOWN_HUNG in p.stderr and '[demo_node]' in p.stderr
+    assert 'stuck_in_teardown' in p.stderr          # the hung frame is in the stack dump
+
+
+def test_a_teardown_that_returns_cancels_the_guard():
+    p, _ = _run(0.0)
+    assert p.returncode == 3
+    assert TEARDOWN_HUNG not in p.stderr
