@@ -184,24 +184,22 @@ class ErrorModel:
         measurements, location, their Jacobians, noise and information) once per distinct
         position, then gathered; the same numbers as `_step_parent` on `points[index]`
         (every array operation there is per alternative and per child until the sum over
-        the children, done in the same order here)."""
+        the children, done in the same order here). The two stations' measurement terms are
+        computed stacked on a leading axis (current station, next station): one array
+        operation for both, element by element the same numbers."""
         n_alt, k = index.shape
         nxt_p = _pose_from(model, np.broadcast_to(nxt, (n_alt, 3)), parent)
-        p1, n1 = parent[:1], nxt_p[:1]                 # (1, n_parent): the shared poses
+        stations = np.concatenate([parent[:1], nxt_p[:1]])[:, None, :]   # (2, 1, n_parent)
         ch = points[None][..., model.child_dims]       # (1, U, n_child)
-        ok_u = np.ones(points.shape[0], dtype=bool)
-        for station in (p1, n1):
-            d = np.hypot(ch[..., 0] - station[:, None, 0], ch[..., 1] - station[:, None, 1])
-            ok_u &= d[0] > 1e-3
+        d = np.hypot(ch[..., 0] - stations[..., 0], ch[..., 1] - stations[..., 1])
+        ok_u = (d[0] > 1e-3) & (d[1] > 1e-3)
         valid = np.all(ok_u[index], axis=1)
         with np.errstate(all='ignore'):
-            meas0 = model.observe_meas(p1[:, None, :], ch)
-            meas1 = model.observe_meas(n1[:, None, :], ch)
-            info = _child_information(model, ch, p1[:, None, :], meas0,
-                                      self._variances(model, meas0), n1[:, None, :], meas1,
-                                      self._variances(model, meas1))[0]
-            valid &= self._spread_ok(meas1[0][index])
-            m = _transfer(model, p1, n1)
+            meas = model.observe_meas(stations, ch)    # (2, U, n_meas)
+            info = _child_information_stacked(model, ch[0], stations, meas,
+                                              self._variances(model, meas))
+            valid &= self._spread_ok(meas[1][index])
+            m = _transfer(model, stations[0], stations[1])
             pcov = _resected_parent_cov([info[index[:, j]] for j in range(k)],
                                         _mm(_mm(m, parent_cov[:1]), _t(m)))
         valid &= np.all(np.isfinite(pcov), axis=(1, 2))
@@ -429,8 +427,24 @@ def _child_information(model: CpsModel, child, station0, meas0, var0, station1, 
     `station1` (`meas1`, `var1`), L = [I | lever arm of a yaw error at the next station]."""
     j0 = model.place(station0, meas0)[2]             # d child / d meas (..., nc, nm)
     j1 = model.place(station1, meas1)[2]
-    inv = _sym_inverse(_mm(j0 * var0[..., None, :], _t(j0)) +
-                       _mm(j1 * var1[..., None, :], _t(j1)))
+    return _information(model, child, station1, _mm(j0 * var0[..., None, :], _t(j0)),
+                        _mm(j1 * var1[..., None, :], _t(j1)))
+
+
+def _child_information_stacked(model: CpsModel, child, stations, meas, var):
+    """`_child_information` with both stations stacked on a leading axis: `stations`
+    (2, ..., n_parent) current then next, `meas` and `var` (2, ..., n_meas) their
+    measurements of the children at `child` (..., n_child) and variances; every operation
+    before the sum of the two stations' terms runs once on both (the same numbers)."""
+    j = model.place(stations, meas)[2]               # (2, ..., nc, nm)
+    s = _mm(j * var[..., None, :], _t(j))
+    return _information(model, child, stations[1], s[0], s[1])
+
+
+def _information(model: CpsModel, child, station1, s0, s1):
+    """L^T S^-1 L of `_child_information` from the two stations' terms J R J^T `s0`, `s1`
+    ((..., nc, nc)) of the child at `child`, the next station at `station1`."""
+    inv = _sym_inverse(s0 + s1)
     nc, yi = model.n_child, model.yaw_index
     lever = np.zeros(inv.shape[:-1])
     lever[..., 0] = station1[..., 1] - child[..., 1]
