@@ -206,7 +206,9 @@ class SafePathPlanner:
         """One point inside every cell that the segments a -> b (M, 2) pass through: a hair
         (1e-7 cell) before and after each grid-line crossing, plus the end points, i.e. an
         exact supercover (a segment through a lattice point enters only the two diagonal
-        cells, as 8-connected moves do): (points (S, 2), owner (S,)). No sorting."""
+        cells, as 8-connected moves do): (points (S, 2), owner (S,)). No sorting. The
+        points are written into one preallocated array, each coordinate from 1-D gathers
+        (the ends, then per axis the crossings a hair before and a hair after)."""
         a = np.atleast_2d(np.asarray(a_uv, dtype=float))
         b = np.atleast_2d(np.asarray(b_uv, dtype=float))
         a, b = np.broadcast_arrays(a, b)
@@ -214,22 +216,35 @@ class SafePathPlanner:
         d = b - a
         length = np.hypot(d[:, 0], d[:, 1])
         hair = 1e-7 / np.maximum(length, 1e-300)
-        pts, owners = [a, b], [np.arange(m), np.arange(m)]
+        lines = []
         for ax in (0, 1):
             lo = np.minimum(a[:, ax], b[:, ax])
             hi = np.maximum(a[:, ax], b[:, ax])
             first = np.floor(lo) + 1.0                      # first grid line above lo
             n = np.maximum(0, np.ceil(hi) - first).astype(np.int64)   # lines in (lo, hi)
-            if n.sum() == 0:
+            lines.append((first, n, int(n.sum())))
+        size = 2 * m + 2 * sum(c for _, _, c in lines)
+        pts = np.empty((size, 2))
+        owner = np.empty(size, dtype=np.int64)
+        ar = np.arange(m)
+        pts[:m], pts[m:2 * m] = a, b
+        owner[:m], owner[m:2 * m] = ar, ar
+        pos = 2 * m
+        side = np.array([-1.0, 1.0])[:, None]
+        for ax, (first, n, cnt) in enumerate(lines):
+            if cnt == 0:
                 continue
-            own = np.repeat(np.arange(m), n)
-            k = np.arange(own.size) - np.repeat(np.cumsum(n) - n, n)
-            a_own, d_own, h_own = a[own], d[own], hair[own]
-            t = (first[own] + k - a_own[:, ax]) / d_own[:, ax]
-            for side in (-1.0, 1.0):
-                pts.append(a_own + d_own * (t + side * h_own)[:, None])
-                owners.append(own)
-        return np.concatenate(pts), np.concatenate(owners)
+            own = np.repeat(ar, n)
+            k = np.arange(cnt) - np.repeat(np.cumsum(n) - n, n)
+            au, av, du, dv = a[own, 0], a[own, 1], d[own, 0], d[own, 1]
+            t = (first[own] + k - (au, av)[ax]) / (du, dv)[ax]
+            ts = t + side * hair[own]                      # (2, cnt): before, after
+            blk = pts[pos:pos + 2 * cnt].reshape(2, cnt, 2)
+            blk[..., 0] = au + du * ts
+            blk[..., 1] = av + dv * ts
+            owner[pos:pos + 2 * cnt].reshape(2, cnt)[:] = own
+            pos += 2 * cnt
+        return pts, owner
 
     def _cell_values(self, pts, layer, outside):
         i = np.floor(pts[:, 0]).astype(np.int64)
