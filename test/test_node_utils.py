@@ -42,3 +42,34 @@ def test_a_teardown_that_returns_cancels_the_guard():
     p, _ = _run(0.0)
     assert p.returncode == 3
     assert TEARDOWN_HUNG not in p.stderr
+
+
+HUNG_NODE = '''
+import faulthandler, signal, time
+faulthandler.register(signal.SIGUSR1, all_threads=True)     # as node_utils.run does
+signal.signal(signal.SIGINT, signal.SIG_IGN)                # a node that will not stop
+print('ready', flush=True)
+def wedged_in_a_callback():
+    while True:
+        time.sleep(0.05)
+wedged_in_a_callback()
+'''
+
+
+def test_the_launcher_takes_the_stacks_of_a_node_it_has_to_kill(tmp_path):
+    import os
+    import signal
+
+    from cps_planner.launcher import NodeProcess, NodeSpec
+
+    (tmp_path / 'hung_node.py').write_text(HUNG_NODE)
+    env = dict(os.environ, PYTHONPATH=str(tmp_path))
+    p = NodeProcess(NodeSpec('hung_node', 'hung_node', rename=False), env, tmp_path / 'logs')
+    p.start()
+    deadline = time.monotonic() + 20
+    while 'ready' not in p.log_text() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert 'ready' in p.log_text()
+    code = p.stop(timeout_s=1.0)                # SIGINT ignored -> SIGUSR1, then SIGKILL
+    assert code == -signal.SIGKILL
+    assert 'wedged_in_a_callback' in p.log_text()
