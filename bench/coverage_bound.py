@@ -145,11 +145,14 @@ def main(argv=None):
                                                4),
            'campaign_wall_s': round(r.wall_s, 1),
            'bound_wall_s': round(time.perf_counter() - t0, 1)}
-    print(f"{out['world']} seed {a.seed}: {r.phase}, {r.scans} scans, coverage {r.coverage:.3f}; "
-          f"{out['unobserved_cells']} of {n} reachable cells unobserved; "
-          f"{out['unreachable_seen_free']} reachable cells seen free but not reachable in the "
-          f"map ({out['unreachable_seen_free_beyond']} beyond the wall band); bound from robot-reachable places {out['bound_from_robot_reachable']:.3f}, "
-          f"from truly reachable places {out['bound_from_truly_reachable']:.3f}", flush=True)
+    line = [f"{out['world']} seed {a.seed}: {r.phase}, {r.scans} scans",
+            f"coverage {r.coverage:.3f}",
+            f"{out['unobserved_cells']} of {n} reachable cells unobserved",
+            f"{out['unreachable_seen_free']} seen free but not reachable in the map "
+            f"({out['unreachable_seen_free_beyond']} beyond the wall band)",
+            f"bound from robot-reachable places {out['bound_from_robot_reachable']:.3f}",
+            f"from truly reachable places {out['bound_from_truly_reachable']:.3f}"]
+    print('; '.join(line), flush=True)
     print(json.dumps(out))
 
 
