@@ -20,6 +20,10 @@ campaign's final map, measures:
   bound for every planner.
 - `bound_from_truly_reachable`: the same from a 0.3 m lattice of the truly reachable cells
   (a robot that enters every place it physically fits).
+- `wide_reachable_0.05` / `wide_reachable_0.10` (truth only): the fraction of the truly
+  reachable cells that a robot 0.05 / 0.10 m wider in radius reaches too, counting the cells
+  within that margin plus one cell of its centres. The rest lies behind passages with less
+  slack than that: a map drawn to the cell cannot show the robot that it fits.
 
 The rays are cast with Open3D (`GridRayCaster`, one scene, fans in chunks); each origin then
 tests only the unobserved cells within range (KD-tree), so no per-cell loop.
@@ -69,6 +73,18 @@ def seeable(blocked: np.ndarray, origins_ij: np.ndarray, targets_ij: np.ndarray,
                 np.int64) % n_rays
             seen[idx[dist <= ranges[k, b]]] = True
     return seen
+
+
+def wide_fraction(world, reach: np.ndarray, radius_m: float, extra_m: float) -> float:
+    """Fraction of `reach` (cells a robot of `radius_m` reaches) that a robot of
+    `radius_m + extra_m` reaches as well (its centres' cells, plus `extra_m` + one cell)."""
+    try:
+        wide = world.free_reachable(world.start_xy, robot_radius_m=radius_m + extra_m)
+    except ValueError:                  # the wider robot does not fit at the start
+        return 0.0
+    d = ndimage.distance_transform_edt(~wide) * world.grid.resolution
+    near = reach & (d <= extra_m + world.grid.resolution + 1e-9)
+    return float(near.sum() / max(int(reach.sum()), 1))
 
 
 def lattice(mask: np.ndarray, step: int) -> np.ndarray:
@@ -143,6 +159,8 @@ def main(argv=None):
                                                4),
            'bound_from_truly_reachable': round(1 - (unseen.shape[0] - int(s_truth.sum())) / n,
                                                4),
+           'wide_reachable_0.05': round(wide_fraction(world, reach, 0.3, 0.05), 4),
+           'wide_reachable_0.10': round(wide_fraction(world, reach, 0.3, 0.10), 4),
            'campaign_wall_s': round(r.wall_s, 1),
            'bound_wall_s': round(time.perf_counter() - t0, 1)}
     line = [f"{out['world']} seed {a.seed}: {r.phase}, {r.scans} scans",
@@ -151,7 +169,9 @@ def main(argv=None):
             f"{out['unreachable_seen_free']} seen free but not reachable in the map "
             f"({out['unreachable_seen_free_beyond']} beyond the wall band)",
             f"bound from robot-reachable places {out['bound_from_robot_reachable']:.3f}",
-            f"from truly reachable places {out['bound_from_truly_reachable']:.3f}"]
+            f"from truly reachable places {out['bound_from_truly_reachable']:.3f}",
+            f"a robot 0.05 / 0.10 m wider reaches {out['wide_reachable_0.05']:.3f} / "
+            f"{out['wide_reachable_0.10']:.3f} of the reachable cells"]
     print('; '.join(line), flush=True)
     print(json.dumps(out))
 
