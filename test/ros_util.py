@@ -10,6 +10,7 @@ import signal
 import threading
 import time
 import warnings
+import weakref
 
 import domain_coordinator
 import rclpy
@@ -129,6 +130,9 @@ class Client:
         rclpy.try_shutdown(context=self.context)
 
 
+LIVE = weakref.WeakSet()    # every Nodes set: conftest.py adds their logs to a failure's report
+
+
 class Nodes:
     """Nodes under test as subprocesses; at teardown SIGINT and exit code 0 is checked."""
 
@@ -136,6 +140,7 @@ class Nodes:
         self.env = ros_env(domain)
         self.log_dir = Path(log_dir)
         self.procs: list[NodeProcess] = []
+        LIVE.add(self)
 
     def start(self, name: str, module: str, params: dict | None = None,
               params_files=(), args=()) -> NodeProcess:
