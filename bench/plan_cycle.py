@@ -21,8 +21,11 @@ Prints one line per state and cycle and, last, a JSON object: map, cells (of the
 grid), shape, scale, cycles, p50_ms / p95_ms / max_ms of the cycle's wall time, cpu_p50_ms /
 cpu_p95_ms of its process CPU time (Open3D's ray casting threads included), stages_ms (per
 stage the median over the cycles, 0 where a stage did not run), the states' known cells,
-the plan outcomes and the 1-minute load average at the end. Wall times on a 2-core machine
-shared with other jobs are pessimistic: compare the CPU figures when the load is high.
+the plan outcomes, the 1-minute load average at the end and `calibration_ms`: the median
+time of a fixed EDT + Delaunay + sort workload before and after the cycles. Wall times on
+a 2-core machine shared with other jobs are pessimistic: compare the CPU figures when the
+load is high, and the calibration times between runs (the machine's speed changes within
+minutes).
 
 The planner is the one planner_node runs: built from the parent and child planner nodes'
 parameter tables (their defaults, which config/cps.yaml holds; child strategy error_aware),
@@ -51,6 +54,28 @@ from cps_msgs_py.grid import GridMap  # noqa: E402
 from cps_planner.core.planner import CpsPlanner  # noqa: E402
 from cps_sim.world import load_world  # noqa: E402
 from planning_maps import place_children, reveal  # noqa: E402
+
+
+def calibration_ms(repeats: int = 15) -> float:
+    """Median wall time (ms) of a fixed workload like a plan cycle's kernels: a Euclidean
+    distance transform of an 800 x 600 mask, a Delaunay of 2000 points and a sort of 10^5
+    numbers (seeded inputs). Printed before and after the timed cycles: on a shared machine
+    it tells how fast the machine was while they ran."""
+    from scipy import ndimage
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(0)
+    mask = rng.random((600, 800)) > 0.01
+    pts = rng.random((2000, 2)) * 100.0
+    vals = rng.random(100_000)
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        ndimage.distance_transform_edt(mask)
+        Delaunay(pts)
+        np.sort(vals)
+        out.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(out))
 
 
 def scaled_truth(grid: GridMap, start_xy, k: int):
@@ -133,6 +158,7 @@ def main(argv=None):
     print(f'exploration: {len(states)} states in {explore_s:.1f} s ({outcome})')
     for g, p, kids in (states[0], states[-1]):   # warm-up: imports, Open3D start-up
         make_planner(a.seed, a.core_defaults).plan(g, p, kids)
+    cal0 = calibration_ms()
     totals, cpus, stages, results = [], [], [], []
     for k in range(a.cycles):
         g, p, kids = states[k * len(states) // a.cycles]
@@ -145,6 +171,8 @@ def main(argv=None):
         results.append(c.state)
         print(f'cycle {k}: state {k * len(states) // a.cycles}, {c.state}, '
               f'{totals[-1]:.1f} ms (cpu {cpus[-1]:.1f} ms)')
+    cal1 = calibration_ms()
+    print(f'calibration workload: {cal0:.1f} ms before, {cal1:.1f} ms after the cycles')
     names = sorted({n for s in stages for n in s})
     med = {n: round(float(np.median([s.get(n, 0.0) for s in stages])), 2) for n in names}
     out = {
@@ -159,6 +187,7 @@ def main(argv=None):
         'cpu_p50_ms': round(float(np.percentile(cpus, 50)), 1),
         'cpu_p95_ms': round(float(np.percentile(cpus, 95)), 1),
         'load_avg_1min': round(os.getloadavg()[0], 2),
+        'calibration_ms': [round(cal0, 2), round(cal1, 2)],
         'known_cells': [int((s[0].data >= 0).sum()) for s in states],
         'outcomes': {r: results.count(r) for r in sorted(set(results))},
         'stages_ms': med,
