@@ -74,6 +74,18 @@ def _validate(params: list[Param], changed) -> SetParametersResult:
     return SetParametersResult(successful=True)
 
 
+def clock_unset(node) -> str | None:
+    """Why `node` cannot stamp data yet, or None: its clock reads 0, which under
+    `use_sim_time` means that no /clock message has arrived (a stamp of 0 is "unset" in
+    ROS; a consumer pairing data by time could never match it)."""
+    if node.get_clock().now().nanoseconds > 0:
+        return None
+    sim = node.get_parameter('use_sim_time').value if node.has_parameter('use_sim_time') \
+        else False
+    return ('no clock yet: use_sim_time is true and no /clock message has arrived' if sim
+            else 'no clock yet: the clock reads 0')
+
+
 def spin_guarded(node, executor) -> None:
     """Spin until shutdown; an exception escaping a callback is logged with its traceback and
     the node keeps working (a node never dies on one bad message)."""

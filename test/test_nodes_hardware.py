@@ -120,6 +120,48 @@ def test_emulators_reject_bad_truth_and_keep_working(hardware):
     assert c.call(Trigger, '/parent/laser/trigger').success
 
 
+def test_emulators_refuse_to_stamp_before_the_clock(tmp_path):
+    """With use_sim_time and no /clock yet their clock reads 0: a scan or an epoch stamped 0
+    could never be paired with a pose (the mapper would hold it for ever), so the laser and
+    the total station refuse, by name, until the first /clock arrives."""
+    from rosgraph_msgs.msg import Clock
+
+    from ros_util import wait_for
+
+    with ros_domain() as dom:
+        nodes = Nodes(dom, tmp_path / 'logs')
+        common = {'world_file': WORLD, 'use_sim_time': True}
+        nodes.start('total_station_node', 'cps_sim.nodes.total_station_node', common)
+        nodes.start('laser_scanner_node', 'cps_sim.nodes.laser_scanner_node', common)
+        c = Client(dom)
+        try:
+            pubs = {}
+            for r, (x, y) in {'parent': (22.0, 30.0), 'child1': (24.0, 30.0),
+                              'child2': (22.0, 32.0)}.items():
+                pubs[r] = c.publisher(f'/sim/{r}/true_pose', PoseStamped, qos.POSE)
+                m = PoseStamped()
+                m.header.frame_id = 'map'
+                m.pose.position.x, m.pose.position.y = x, y
+                m.pose.orientation.w = 1.0
+                pubs[r].publish(m)                          # latched: no world_node here
+            for srv in ('/parent/laser/trigger', '/parent/total_station/measure_points'):
+                res = wait_for(lambda: (lambda r: r if 'no clock yet' in r.message else None)(
+                    c.call(Trigger, srv)), 30, f'{srv} refusing for the clock')
+                assert not res.success and 'use_sim_time' in res.message
+            clock = c.publisher('/clock', Clock, qos.CLOCK)
+            msg = Clock()
+            msg.clock.sec = 5
+
+            def scans():
+                clock.publish(msg)
+                return c.call(Trigger, '/parent/laser/trigger').success
+            wait_for(scans, 30, 'a scan once /clock arrived')
+            assert 'scan refused: no clock yet' in nodes.procs[1].log_text()
+        finally:
+            c.close()
+            nodes.stop_all(check=True)
+
+
 def test_coordinator_rejects_bad_poses(tmp_path):
     from geometry_msgs.msg import PoseWithCovarianceStamped
     from cps_msgs_py.pose import pose_to_msg

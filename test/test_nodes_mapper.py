@@ -118,6 +118,8 @@ def test_bad_clouds_and_poses_rejected(mapper):
                          fields=['a', 'b'])
     pub.publish(noxyz)
     wait_for(lambda: m.log_text().count('rejected') >= 2, 15, 'cloud without x/y/z logged')
+    pub.publish(create_cloud(np.zeros((5, 3), np.float32), 'parent/laser', stamp=0))
+    wait_for(lambda: 'header.stamp is 0' in m.log_text(), 15, 'scan stamped 0 logged')
     bad = pose_to_msg(22.0, 30.0, 0.0, 0.0, None, 'map', 5)
     bad.pose.pose.position.x = math.nan
     pose_pub.publish(bad)

@@ -137,6 +137,12 @@ class MapperNode(Node):
             self.get_logger().error(f'scan {scan_id} rejected: header.frame_id '
                                     f'{msg.header.frame_id!r}, expected {self.laser_frame!r}')
             return
+        if stamp == 0:
+            # "unset" in ROS (a sim-time sender before its first /clock): no estimate can be
+            # stamped at or before it, so it would wait for ever
+            self.get_logger().error(f'scan {scan_id} rejected: header.stamp is 0 (the sender '
+                                    'has no clock yet)')
+            return
         try:
             pts = xyz(msg, dtype=np.float32)
         except (CloudError, ValueError) as err:

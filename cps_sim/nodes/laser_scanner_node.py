@@ -14,7 +14,7 @@ from std_srvs.srv import Trigger
 
 from cps_msgs_py import qos
 from cps_msgs_py.cloud import create_cloud
-from cps_msgs_py.node_utils import declare, Param, run
+from cps_msgs_py.node_utils import clock_unset, declare, Param, run
 from cps_msgs_py.topics import LASER_FRAME_SUFFIX, MAP_FRAME, robot_frame, SERVICES, topic
 from cps_sim.laser import LaserScanner
 from cps_sim.nodes.truth import TruthCache
@@ -60,6 +60,11 @@ class LaserScannerNode(Node):
         if pose is None:
             res.success, res.message = False, 'no parent pose yet'
             self.get_logger().error(f'scan refused: {res.message}')
+            return res
+        why = clock_unset(self)
+        if why is not None:        # a cloud stamped 0 could never be paired with a pose
+            res.success, res.message = False, why
+            self.get_logger().error(f'scan refused: {why}')
             return res
         t0 = time.perf_counter()
         pts = self.scanner.scan(pose)

@@ -15,7 +15,7 @@ from std_srvs.srv import Trigger
 
 from cps_msgs_py import qos
 from cps_msgs_py.measurements import measurements_to_msg
-from cps_msgs_py.node_utils import declare, Param, run
+from cps_msgs_py.node_utils import clock_unset, declare, Param, run
 from cps_msgs_py.topics import (MAP_FRAME, robot_frame, SERVICES, topic,
                                 TOTAL_STATION_FRAME_SUFFIX)
 from cps_sim.nodes.truth import TruthCache
@@ -71,6 +71,11 @@ class TotalStationNode(Node):
             res.success = False
             res.message = f'no pose yet for {missing}'
             self.get_logger().error(f'measure_{program}: {res.message}')
+            return res
+        why = clock_unset(self)
+        if why is not None:        # an epoch stamped 0 could never be paired in time
+            res.success, res.message = False, why
+            self.get_logger().error(f'measure_{program}: {why}')
             return res
         parent = self.truth.poses[self.p.parent_name]
         targets = {k: self.truth.poses[n][:2] for k, n in enumerate(self.p.child_names)}
