@@ -74,6 +74,16 @@ def _validate(params: list[Param], changed) -> SetParametersResult:
     return SetParametersResult(successful=True)
 
 
+# how the emulated hardware's Trigger services begin a refusal that means "not ready yet"
+# (inputs still connecting), as opposed to a failed scan or measurement
+NOT_READY_PREFIXES = ('no clock yet', 'no pose yet', 'no parent pose yet')
+
+
+def not_ready(message: str) -> bool:
+    """True when a Trigger response's message says the device is not ready yet."""
+    return str(message).startswith(NOT_READY_PREFIXES)
+
+
 def clock_unset(node) -> str | None:
     """Why `node` cannot stamp data yet, or None: its clock reads 0, which under
     `use_sim_time` means that no /clock message has arrived (a stamp of 0 is "unset" in

@@ -29,7 +29,7 @@ from rclpy.node import Node
 from std_srvs.srv import Trigger
 
 from cps_msgs_py import qos
-from cps_msgs_py.node_utils import declare, Param, run
+from cps_msgs_py.node_utils import declare, not_ready, Param, run
 from cps_msgs_py.pose import path_from_msg, path_to_msg, pose_from_msg, pose_stamped, \
     PoseError, stamp_to_ns
 from cps_msgs_py.topics import MAP_FRAME, SERVICES, topic
@@ -338,6 +338,15 @@ class CoordinatorNode(Node):
         if not fut.done():
             return False
         res = fut.result()
+        if not res.success and not_ready(res.message):
+            # the total station is still connecting to its inputs (truth poses, /clock): ask
+            # again every 0.5 s until the deadline, then count a failure (as for a scan)
+            if self.expired():
+                self.failure(f'measurement {a.program}: {res.message}')
+            elif self.now_wall() >= self.pending.setdefault('retry_at', self.now_wall() + 0.5):
+                self.pending['fut'] = self.cli[a.program].call_async(Trigger.Request())
+                self.pending.pop('retry_at')
+            return False
         if 'not measured' in res.message:
             self.add_blocked(a.program, res.message.split('not measured', 1)[1])
         if not res.success or 'not measured' in res.message:
@@ -516,6 +525,11 @@ class CoordinatorNode(Node):
             # nobody moved: the parent stands at the target, take the scan again
             self.queue = [Scan(failed.step)]
             self.phase = 'running'
+        elif self.scans == 0 and int((self.mapper_status or {}).get('scans', 0)) == 0:
+            # nothing scanned yet, so there is no map to plan on: the start sequence again
+            self.queue = [Measure('points', -1), Scan(-1)]
+            self.phase = 'running'
+            self.log('no scan yet: locating the children from the known start again')
         else:
             self.start_planning()
         self.publish_state()
