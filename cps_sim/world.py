@@ -326,11 +326,25 @@ def _legacy_mesh(verts: np.ndarray, tris: np.ndarray):
 
 
 # -- grid worlds ----------------------------------------------------------------------------
-def truth_grid(grid: GridMap) -> GridMap:
-    """0/100 copy of `grid`: values in [0, 50) free, anything else (unknown too) occupied."""
+def truth_grid(grid: GridMap, close_border: bool = True) -> GridMap:
+    """0/100 copy of `grid`: values in [0, 50) free, anything else (unknown too) occupied.
+
+    `close_border`: a map whose free cells reach the image's edge (an open map: the
+    recorded area ended there, not a wall) gets those edge cells occupied, so that the
+    world ends at the map's edge: no ray escapes into a void with nothing to return it and
+    no robot is planned off the map. The grid keeps the image's cells and geometry;
+    `meta['closed_border_cells']` counts the edge cells made occupied."""
     d = grid.data
     free = (d >= 0) & (d < 50)
-    out = grid.copy(np.where(free, 0, 100).astype(np.int8))
+    data = np.where(free, 0, 100).astype(np.int8)
+    edge = np.zeros(free.shape, dtype=bool)
+    if close_border:
+        edge[[0, -1], :] = True
+        edge[:, [0, -1]] = True
+        edge &= free
+        data[edge] = 100
+    out = grid.copy(data)
+    out.meta['closed_border_cells'] = int(edge.sum())
     return out
 
 
@@ -351,11 +365,12 @@ def suggest_start(grid: GridMap, robot_radius_m: float = START_ROBOT_RADIUS_M):
 
 def world_from_grid(grid: GridMap, name: str = 'grid',
                     height_m: float = DEFAULT_GRID_HEIGHT_M, start_xy=None,
-                    source: str = '') -> World:
-    """A world from an occupancy grid: occupied (and unknown) cells extruded to `height_m`."""
+                    source: str = '', close_border: bool = True) -> World:
+    """A world from an occupancy grid: occupied (and unknown) cells extruded to `height_m`;
+    free cells on the grid's edge too unless `close_border` is false (`truth_grid`)."""
     if not (isinstance(height_m, (int, float)) and math.isfinite(height_m) and height_m > 0):
         raise WorldFileError('default_height_m', height_m, 'must be a finite number > 0')
-    truth = truth_grid(grid)
+    truth = truth_grid(grid, close_border)
     verts_uv, tris = grid_mesh_arrays(truth.data == 100, float(height_m))
     verts, tris = _concat([(_cells_to_world(truth, verts_uv), tris), ground_arrays(truth)])
     if start_xy is None:

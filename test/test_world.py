@@ -222,11 +222,32 @@ def test_map_server_world_extra_keys_and_yaw(tmp_path):
 def test_world_from_grid_merged_faces():
     data = np.zeros((10, 40), dtype=np.int8)
     data[3:6, 2:38] = 100                              # one 36 x 3 block
-    w = world_from_grid(GridMap(data=data, resolution=0.1))
+    w = world_from_grid(GridMap(data=data, resolution=0.1), close_border=False)
     # walls: 2 short sides (3 cells) + 2 long sides (36 cells -> 3 pieces of <= 16);
     # roof: 3 rows x 3 pieces; ground: 1 quad -> (2 + 6 + 9 + 1) quads
     assert w.triangle_count == 2 * (2 + 6 + 9 + 1)
     assert w.free_reachable((0.5, 0.1), 0.0).sum() == 400 - 108
+
+
+def test_open_map_is_closed_at_its_edge(tmp_path):
+    """Free cells on the image's edge (an open map) become occupied: the world ends there
+    (a ray from inside meets the edge cells' face) and the start is not put on the edge."""
+    data = np.zeros((20, 30), dtype=np.int8)
+    data[8:12, 12:18] = 100                            # one box in an open field
+    path = write_map_server(GridMap(data=data, resolution=0.1, origin_x=-1.0,
+                                    origin_y=2.0), tmp_path / 'open.yaml')
+    w = load_world(path)
+    assert w.grid.shape == (20, 30) and w.grid.origin_x == -1.0
+    assert w.grid.meta['closed_border_cells'] == 2 * (20 + 30) - 4
+    assert (w.grid.data[[0, -1], :] == 100).all() and (w.grid.data[:, [0, -1]] == 100).all()
+    assert (w.grid.data[1:-1, 1:-1] == data[1:-1, 1:-1]).all()
+    # from (x, y) = (-1.0 + 0.5, 2.0 + 0.5) towards -x: the edge column's face at x = -0.9
+    t, _ = cast(w.scene(), [[-0.5, 2.5, 1.0]], [-1.0, 0.0, 0.0])
+    assert t[0] == pytest.approx(0.4, abs=1e-4)
+    i, j = w.grid.world_to_cell(*w.start_xy)
+    assert 3 <= i <= 26 and 3 <= j <= 16
+    closed = write_map_server(w.grid, tmp_path / 'closed.yaml')
+    assert load_world(closed).grid.meta['closed_border_cells'] == 0
 
 
 # -- errors ---------------------------------------------------------------------------------
