@@ -500,13 +500,8 @@ class _Engine:
                                        blocked_lines=np.array(self.blocked).reshape(-1, 2, 2))
             except PlanningError as e:
                 self.time_s['plan'] += time.perf_counter() - t0
-                try:
-                    self.planner.plan_parent(grid, (px, py), scanned)
-                except PlanningError:
-                    # the parent planner node publishes no ranked target: the child planner
-                    # node reports 'done'
-                    self.finish(f'planner done: parent planning failed: {e}')
-                    return
+                # as over DDS: the planner's status is 'error' (parent or child half),
+                # which the coordinator counts as a failure (bounded retries), not 'done'
                 self.failure(f'planner: error: {e}')
                 return
             self.time_s['plan'] += time.perf_counter() - t0

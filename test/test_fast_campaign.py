@@ -144,3 +144,46 @@ def test_cli_prints_json_and_writes_metrics(world_file, tmp_path, capsys):
     saved = json.loads((out / 'metrics.json').read_text())
     assert len(saved['history']) == 2 and saved['coverage'] == last['coverage']
     assert (out / 'map.yaml').exists() and (out / 'map.pgm').exists()
+
+
+@pytest.fixture(scope='module')
+def open_yard():
+    """The shared yard map with its fence ring made free: its free space reaches the image's
+    edge, as in an outdoor map cut where the recording ended."""
+    from pathlib import Path
+
+    from cps_sim.map_io import read_map_server
+
+    path = Path(__file__).resolve().parents[2] / 'shared' / 'maps' / \
+        'simple_building_yard.yaml'
+    if not path.is_file():
+        pytest.skip(f'{path} not present')
+    g = read_map_server(path)
+    d = g.data.copy()
+    d[[0, -1], :] = 0
+    d[:, [0, -1]] = 0
+    return g.copy(d)
+
+
+def test_open_map_campaign_covers_it(open_yard):
+    from cps_sim.world import world_from_grid
+
+    w = world_from_grid(open_yard, name='open_yard')
+    assert w.grid.meta['closed_border_cells'] > 0
+    res = run_campaign(w, seed=1, progress=None)
+    assert res.phase == 'finished' and res.coverage >= 0.99, res.reason
+
+
+def test_planner_error_is_a_failure_not_done(open_yard):
+    # left open, the world puts the start on the map's corner cell (the distance transform
+    # sees no obstacle beyond the image): after the first scan the parent stands where the
+    # planner finds no traversable cell. That is a failure (retries, then 'failed'), as
+    # coordinator_node counts the planner's 'error' status, not "nothing left to see"
+    from cps_sim.world import world_from_grid
+
+    w = world_from_grid(open_yard, name='open_yard', close_border=False)
+    res = run_campaign(w, seed=1, progress=None,
+                       params={'coordinator_node': {'max_retries': 1}})
+    assert res.phase == 'failed' and res.scans == 1
+    assert len(res.failures) == 2
+    assert all('planner: error' in f and "'parent_xy'" in f for f in res.failures)
