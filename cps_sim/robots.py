@@ -321,7 +321,8 @@ class Team:
         self.grid = grid
         self.robots = list(robots)
         self.robot_collisions = bool(robot_collisions)
-        self.analysis_ = analyze(grid, MapParams(robot_radius_m=robots[0].radius_m))
+        self.analysis_ = analyze(grid, MapParams(robot_radius_m=robots[0].radius_m,
+                                                 edge_is_obstacle=False))
         clear = self.analysis_.clearance_m
         self._clearance = np.where(np.isfinite(clear), clear, 1e9)
         self.check_spacing_m = (0.5 * grid.resolution if check_spacing_m is None
@@ -365,7 +366,8 @@ class Team:
         kw = dict(radius_m=radius_m, speed_mps=speed_mps, yaw_rate_radps=yaw_rate_radps,
                   marker_height_m=marker_height_m)
         parent = Robot(parent_name, sx, sy, start_yaw, **kw)
-        clear = analyze(grid, MapParams(robot_radius_m=radius_m)).clearance_m
+        clear = analyze(grid, MapParams(robot_radius_m=radius_m,
+                                        edge_is_obstacle=False)).clearance_m
         if _clearance_at(grid, clear, [[sx, sy]])[0] < radius_m:
             raise SimParamError('start_xy', (sx, sy), 'the parent does not fit there')
         rel = np.deg2rad([90, -90, 180, 135, -135, 45, -45, 0, 157.5, -157.5, 112.5, -112.5,

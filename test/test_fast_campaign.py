@@ -174,16 +174,16 @@ def test_open_map_campaign_covers_it(open_yard):
     assert res.phase == 'finished' and res.coverage >= 0.99, res.reason
 
 
-def test_planner_error_is_a_failure_not_done(open_yard):
-    # left open, the world puts the start on the map's corner cell (the distance transform
-    # sees no obstacle beyond the image): after the first scan the parent stands where the
-    # planner finds no traversable cell. That is a failure (retries, then 'failed'), as
-    # coordinator_node counts the planner's 'error' status, not "nothing left to see"
-    from cps_sim.world import world_from_grid
-
-    w = world_from_grid(open_yard, name='open_yard', close_border=False)
-    res = run_campaign(w, seed=1, progress=None,
-                       params={'coordinator_node': {'max_retries': 1}})
+def test_planner_error_is_a_failure_not_done(world):
+    # planners that read every known cell as occupied (occupied_thresh 0) find the parent
+    # in an occupied cell after the first scan: the planner's status is 'error', which
+    # coordinator_node counts as a failure (retries, then 'failed'), not as "nothing left
+    # to see"
+    on = {'ros__parameters': {'occupied_thresh': 0}}
+    res = run_campaign(world, seed=3, progress=None,
+                       params={'parent_planner_node': on, 'child_planner_node': on,
+                               'coordinator_node': {'max_retries': 1}})
     assert res.phase == 'failed' and res.scans == 1
     assert len(res.failures) == 2
-    assert all('planner: error' in f and "'parent_xy'" in f for f in res.failures)
+    assert all('planner: error' in f and "'parent_xy'" in f and 'occupied' in f
+               for f in res.failures)

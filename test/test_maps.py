@@ -20,8 +20,12 @@ def _edt_reference(grid: GridMap, params: MapParams):
     occupied = d >= params.occupied_thresh
     free = (d >= 0) & (d <= params.free_thresh)
     obstacle = occupied | unknown if params.unknown_is_obstacle else occupied
-    if obstacle.any():
-        dist = ndimage.distance_transform_edt(~obstacle) * grid.resolution
+    # beyond the grid is unknown: an obstacle ring outside it when unknown is one
+    ring = 1 if params.unknown_is_obstacle else 0
+    padded = np.pad(obstacle, ring, constant_values=True)
+    if padded.any():
+        dist = ndimage.distance_transform_edt(~padded) * grid.resolution
+        dist = dist[ring:dist.shape[0] - ring, ring:dist.shape[1] - ring]
         clearance = np.maximum(dist - 0.5 * grid.resolution, 0.0)
     else:
         clearance = np.full(d.shape, np.inf)
@@ -71,8 +75,27 @@ def test_clearance_at_is_exact(seed):
 
 def test_clearance_at_without_any_obstacle_is_inf():
     g = GridMap(data=np.zeros((20, 30), np.int8), resolution=0.1)
-    a = analyze(g)
+    a = analyze(g, MapParams(unknown_is_obstacle=False))
     assert np.isinf(a.clearance_at([3, 10], [4, 12])).all()
+
+
+def test_beyond_the_grid_is_unknown_space():
+    # a grid free to its edges (a map cut off where the recording ended): with unknown an
+    # obstacle (the default) the outside is too, so no robot stands with its body off the
+    # map; the same band as for an unknown ring around the grid
+    g = GridMap(data=np.zeros((20, 30), np.int8), resolution=0.1)
+    a = analyze(g, MapParams(robot_radius_m=0.3))
+    ringed = GridMap(data=np.pad(g.data, 1, constant_values=-1), resolution=0.1)
+    b = analyze(ringed, MapParams(robot_radius_m=0.3))
+    assert (a.traversable == b.traversable[1:-1, 1:-1]).all()
+    assert np.allclose(a.clearance_m, b.clearance_m[1:-1, 1:-1])
+    assert a.traversable[3:-3, 3:-3].all() and not a.traversable[:3].any() \
+        and not a.traversable[:, -3:].any()
+    assert a.clearance_m[0, 15] == pytest.approx(0.05) and \
+        a.clearance_m[10, 15] == pytest.approx(0.95)
+    assert a.clearance_at([0, 15], [5, 10]) == pytest.approx([0.05, 0.95])
+    free = analyze(g, MapParams(robot_radius_m=0.3, unknown_is_obstacle=False))
+    assert free.traversable.all() and np.isinf(free.clearance_m).all()
 
 
 @pytest.mark.parametrize('ry,rx', [(0, 0), (1, 0), (0, 2), (3, 1), (5, 5), (40, 2)])

@@ -32,6 +32,9 @@ class MapParams:
     occupied_thresh: int = 65      # cell value >= this is occupied
     robot_radius_m: float = 0.3    # clearance a robot needs from any obstacle
     unknown_is_obstacle: bool = True  # for clearance and traversability
+    # with unknown_is_obstacle, the space beyond the grid's edge (unknown) too; off for a
+    # simulator's truth, whose robots report leaving the map instead
+    edge_is_obstacle: bool = True
 
 
 @dataclass(frozen=True)
@@ -317,8 +320,9 @@ class MapAnalysis:
     @cached_property
     def clearance_m(self) -> np.ndarray:
         """Distance (m) from each cell centre to the nearest obstacle cell's edge (centre
-        distance minus half a cell); 0 on obstacles, inf if there is no obstacle. Computed
-        on first use (Euclidean distance transform)."""
+        distance minus half a cell); 0 on obstacles, inf if there is no obstacle. With
+        `unknown_is_obstacle` and `edge_is_obstacle` the cells beyond the grid's edge count
+        as obstacles (unknown space). Computed on first use (Euclidean distance transform)."""
         obstacle = self.obstacle
         res = self.grid.resolution
         if obstacle.any():
@@ -326,13 +330,20 @@ class MapAnalysis:
             clearance = np.maximum(dist - 0.5 * res, 0.0)
         else:
             clearance = np.full(obstacle.shape, np.inf)
+        if self.params.unknown_is_obstacle and self.params.edge_is_obstacle:
+            # beyond the grid's edge is unknown: an obstacle one cell past the edge, as
+            # `traversable_mask` and `capped_clearance` count it
+            h, w = obstacle.shape
+            er = (np.minimum(np.arange(h), np.arange(h)[::-1]) + 0.5) * res
+            ec = (np.minimum(np.arange(w), np.arange(w)[::-1]) + 0.5) * res
+            np.minimum(clearance, np.minimum.outer(er, ec), out=clearance)
         clearance[obstacle] = 0.0
         return clearance
 
     def clearance_at(self, i, j, window_m: float = 3.0) -> np.ndarray:
-        """Exact clearance (m, as `clearance_m`) of cells (i, j) (arrays), from square
-        windows of half-size `window_m` around each, doubled for the cells that have no
-        obstacle within their window (no full distance transform)."""
+        """Exact clearance (m, as `clearance_m`: beyond the grid is unknown) of cells (i, j)
+        (arrays), from square windows of half-size `window_m` around each, doubled for the
+        cells that have no obstacle within their window (no full distance transform)."""
         i = np.atleast_1d(np.asarray(i, dtype=np.int64))
         j = np.atleast_1d(np.asarray(j, dtype=np.int64))
         res = self.grid.resolution
@@ -341,6 +352,7 @@ class MapAnalysis:
         todo = np.arange(i.size)
         r = max(1, int(math.ceil(window_m / res)))
         flat_obstacle = np.ascontiguousarray(self.obstacle).ravel()
+        edge = self.params.unknown_is_obstacle and self.params.edge_is_obstacle
         while todo.size:
             dj, di, d = _window_offsets(r)
             jj = j[todo, None] + dj[None, :]
@@ -348,6 +360,8 @@ class MapAnalysis:
             ok = (jj >= 0) & (jj < h) & (ii >= 0) & (ii < w)
             # one flat gather (cheaper than a 2-D fancy index)
             win = flat_obstacle[np.clip(jj, 0, h - 1) * w + np.clip(ii, 0, w - 1)] & ok
+            if edge:        # beyond the grid is unknown space, as in `clearance_m`
+                win |= ~ok
             dmin = np.where(win, d[None, :], np.inf).min(axis=1)
             found = dmin <= r  # within the inscribed disc: nothing outside can be nearer
             out[todo[found]] = np.maximum(dmin[found] * res - 0.5 * res, 0.0)
@@ -416,10 +430,12 @@ class MapAnalysis:
 
 
 def traversable_mask(free: np.ndarray, obstacle: np.ndarray, resolution: float,
-                     robot_radius_m: float) -> np.ndarray:
+                     robot_radius_m: float, edge_is_obstacle: bool = True) -> np.ndarray:
     """Free cells whose clearance (centre distance to the nearest obstacle cell centre minus
     half a cell) is >= `robot_radius_m`: exactly the distance-transform definition of
-    `MapAnalysis.clearance_m`, without a distance transform."""
+    `MapAnalysis.clearance_m`, without a distance transform. `edge_is_obstacle`: the
+    cells beyond the grid's edge count as obstacles (as unknown cells do by default), so
+    no robot is placed where its body would stand off the map."""
     # an obstacle at squared offset d2 (cells^2) blocks when sqrt(d2)*res - res/2 < radius;
     # evaluate that same float expression to find the first d2 that does not block
     rho = robot_radius_m / resolution + 0.5
@@ -428,6 +444,16 @@ def traversable_mask(free: np.ndarray, obstacle: np.ndarray, resolution: float,
     d2_limit = int(np.argmin(blocks))
     blocked = disc_dilation(obstacle, d2_limit)
     np.greater(free, blocked, out=blocked)        # free and not blocked, in place
+    if edge_is_obstacle:
+        # the cells beyond the grid's edge as obstacles (unknown space): an edge cell at
+        # index k (from the edge) has one at axis offset k + 1, which blocks when
+        # (k + 1)^2 < d2_limit
+        b = int(math.isqrt(max(d2_limit - 1, 0)))
+        if b:
+            blocked[:b] = False
+            blocked[-b:] = False
+            blocked[:, :b] = False
+            blocked[:, -b:] = False
     return blocked
 
 
@@ -451,7 +477,8 @@ def analyze(grid: GridMap, params: MapParams | None = None, crop: bool = False) 
         obstacle = u >= params.occupied_thresh
     else:
         obstacle = occupied | unknown if params.unknown_is_obstacle else occupied
-    traversable = traversable_mask(free, obstacle, g.resolution, params.robot_radius_m)
+    traversable = traversable_mask(free, obstacle, g.resolution, params.robot_radius_m,
+                                   params.unknown_is_obstacle and params.edge_is_obstacle)
     out = MapAnalysis(grid=g, params=params, free=free, occupied=occupied, unknown=unknown,
                       traversable=traversable, box=box)
     out.__dict__['obstacle'] = obstacle  # seed the cached property
