@@ -187,3 +187,28 @@ def test_planner_error_is_a_failure_not_done(world):
     assert len(res.failures) == 2
     assert all('planner: error' in f and "'parent_xy'" in f and 'occupied' in f
                for f in res.failures)
+
+
+def test_map_in_another_form_is_covered(tmp_path):
+    """A map as other tools write them: the shared small_house at 0.05 m/cell (the mapper
+    keeps 0.1 m), unknown (205) outside its walls as SLAM maps have, a far-off origin, as a
+    PNG with negate: 1. The campaign covers it as it covers the original (0.993)."""
+    from pathlib import Path
+
+    import numpy as np
+    from PIL import Image
+    from scipy import ndimage
+
+    src = Path(__file__).resolve().parents[2] / 'shared' / 'maps' / 'small_house.pgm'
+    if not src.is_file():
+        pytest.skip(f'{src} not present')
+    img = np.array(Image.open(src))
+    free = img > 200
+    img[ndimage.distance_transform_edt(~free) > 2] = 205
+    fine = np.kron(img, np.ones((2, 2), np.uint8))
+    Image.fromarray(255 - fine).save(tmp_path / 'house.png')
+    (tmp_path / 'house.yaml').write_text(
+        'image: house.png\nmode: trinary\nresolution: 0.05\norigin: [-250.0, 1300.5, 0.0]\n'
+        'negate: 1\noccupied_thresh: 0.65\nfree_thresh: 0.196\n')
+    res = run_campaign(tmp_path / 'house.yaml', seed=1, progress=None)
+    assert res.phase == 'finished' and res.coverage >= 0.99, (res.reason, res.coverage)
