@@ -3,7 +3,10 @@
 `load_world(path)` reads either kind of world file, chosen by content:
 
 1. A nav2 map_server YAML (it has an `image:` key; see `cps_sim.map_io`). Cells with a value in
-   [0, 50) are free, every other cell (occupied, unknown, >= 50) is occupied. Occupied cells are
+   [0, 50) are free, every other cell (occupied, unknown, >= 50) is occupied, except unknown
+   pockets of at most `unknown_pocket_m2` (optional YAML key, default 0.25 m², 0: none)
+   that touch only free cells, which are floor, and free cells on the image's edge, which
+   become walls (`truth_grid`). Occupied cells are
    extruded to `default_height_m` (argument, else an optional YAML key `default_height_m`,
    else 3.0 m). An optional extra key `start: [x, y]` (ignored by map_server) gives the
    suggested start; without it the start is the cell of largest clearance in the largest
@@ -69,6 +72,8 @@ from cps_planner.core.maps import analyze, MapParams
 from cps_sim import map_io
 
 DEFAULT_GRID_HEIGHT_M = 3.0
+# unknown pockets of a map_server map up to this area, enclosed by free cells, are floor
+DEFAULT_UNKNOWN_POCKET_M2 = 0.25
 DEFAULT_FENCE_HEIGHT_M = 2.0
 DEFAULT_FENCE_THICKNESS_M = 0.2
 START_ROBOT_RADIUS_M = 0.3
@@ -326,8 +331,14 @@ def _legacy_mesh(verts: np.ndarray, tris: np.ndarray):
 
 
 # -- grid worlds ----------------------------------------------------------------------------
-def truth_grid(grid: GridMap, close_border: bool = True) -> GridMap:
+def truth_grid(grid: GridMap, close_border: bool = True,
+               unknown_pocket_m2: float = DEFAULT_UNKNOWN_POCKET_M2) -> GridMap:
     """0/100 copy of `grid`: values in [0, 50) free, anything else (unknown too) occupied.
+
+    `unknown_pocket_m2`: an unknown pocket (8-connected) of at most this area that touches
+    only free cells (no occupied or uncertain cell, not the grid's edge) is free: a SLAM map's
+    specks of floor no ray happened to cross, not pillars. Larger unknown regions, and any
+    next to a wall, stay occupied. `meta['unknown_pocket_cells']` counts the cells freed.
 
     `close_border`: a map whose free cells reach the image's edge (an open map: the
     recorded area ended there, not a wall) gets those edge cells occupied, so that the
@@ -336,6 +347,22 @@ def truth_grid(grid: GridMap, close_border: bool = True) -> GridMap:
     `meta['closed_border_cells']` counts the edge cells made occupied."""
     d = grid.data
     free = (d >= 0) & (d < 50)
+    pockets = np.zeros(free.shape, dtype=bool)
+    unknown = d < 0
+    max_cells = int(math.floor(unknown_pocket_m2 / grid.resolution ** 2 + 1e-9))
+    if max_cells >= 1 and unknown.any():
+        lab, n = ndimage.label(unknown, structure=_EIGHT)
+        size = np.bincount(lab.ravel(), minlength=n + 1)
+        bad = np.zeros(n + 1, dtype=bool)
+        bad[0] = True
+        bad[size > max_cells] = True
+        # next to a known cell that is not free, or on the grid's edge
+        near = ndimage.binary_dilation(~free & ~unknown, structure=_EIGHT) & unknown
+        bad[np.unique(lab[near])] = True
+        for rim in (lab[0], lab[-1], lab[:, 0], lab[:, -1]):
+            bad[np.unique(rim)] = True
+        pockets = ~bad[lab]
+        free = free | pockets
     data = np.where(free, 0, 100).astype(np.int8)
     edge = np.zeros(free.shape, dtype=bool)
     if close_border:
@@ -345,6 +372,7 @@ def truth_grid(grid: GridMap, close_border: bool = True) -> GridMap:
         data[edge] = 100
     out = grid.copy(data)
     out.meta['closed_border_cells'] = int(edge.sum())
+    out.meta['unknown_pocket_cells'] = int(pockets.sum())
     return out
 
 
@@ -365,12 +393,14 @@ def suggest_start(grid: GridMap, robot_radius_m: float = START_ROBOT_RADIUS_M):
 
 def world_from_grid(grid: GridMap, name: str = 'grid',
                     height_m: float = DEFAULT_GRID_HEIGHT_M, start_xy=None,
-                    source: str = '', close_border: bool = True) -> World:
+                    source: str = '', close_border: bool = True,
+                    unknown_pocket_m2: float = DEFAULT_UNKNOWN_POCKET_M2) -> World:
     """A world from an occupancy grid: occupied (and unknown) cells extruded to `height_m`;
-    free cells on the grid's edge too unless `close_border` is false (`truth_grid`)."""
+    free cells on the grid's edge too unless `close_border` is false, small unknown pockets
+    inside free space are floor (`truth_grid`)."""
     if not (isinstance(height_m, (int, float)) and math.isfinite(height_m) and height_m > 0):
         raise WorldFileError('default_height_m', height_m, 'must be a finite number > 0')
-    truth = truth_grid(grid, close_border)
+    truth = truth_grid(grid, close_border, unknown_pocket_m2)
     verts_uv, tris = grid_mesh_arrays(truth.data == 100, float(height_m))
     verts, tris = _concat([(_cells_to_world(truth, verts_uv), tris), ground_arrays(truth)])
     if start_xy is None:
@@ -572,8 +602,13 @@ def load_world(path, default_height_m: float | None = None) -> World:
         if default_height_m is None:
             default_height_m = _number(extra, 'default_height_m', path,
                                        default=DEFAULT_GRID_HEIGHT_M)
+        pocket = extra.get('unknown_pocket_m2', DEFAULT_UNKNOWN_POCKET_M2)
+        if not map_io._is_number(pocket) or pocket < 0:
+            raise WorldFileError('unknown_pocket_m2', pocket, 'must be a finite number >= 0',
+                                 path)
         return world_from_grid(grid, name=path.stem, height_m=default_height_m,
-                               start_xy=extra.get('start'), source=str(path))
+                               start_xy=extra.get('start'), source=str(path),
+                               unknown_pocket_m2=float(pocket))
     if 'bounds' in doc or 'obstacles' in doc:
         return world_from_polygons(doc, path, default_height_m)
     raise WorldFileError('world', sorted(doc),

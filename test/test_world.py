@@ -200,7 +200,8 @@ def test_shared_maps_load_as_worlds():
 def test_map_server_world_extra_keys_and_yaw(tmp_path):
     data = np.zeros((20, 30), dtype=np.int8)
     data[:, 20] = 100                                  # a wall along column 20
-    data[5, 5] = -1                                    # unknown becomes occupied
+    data[5, 5] = -1                                    # an unknown speck in free space
+    data[5, 19] = -1                                   # unknown next to the wall
     g = GridMap(data=data, resolution=0.1, origin_x=1.0, origin_y=-2.0,
                 origin_yaw=math.pi / 2)
     path = write_map_server(g, tmp_path / 'rot.yaml')
@@ -208,7 +209,8 @@ def test_map_server_world_extra_keys_and_yaw(tmp_path):
         f.write('start: [0.5, -1.0]\ndefault_height_m: 4.5\n')
     w = load_world(path)
     assert w.start_xy == (0.5, -1.0) and w.default_height_m == 4.5
-    assert w.grid.data[5, 5] == 100 and set(np.unique(w.grid.data)) == {0, 100}
+    assert w.grid.data[5, 5] == 0 and w.grid.data[5, 19] == 100    # floor; part of the wall
+    assert w.grid.meta['unknown_pocket_cells'] == 1 and set(np.unique(w.grid.data)) == {0, 100}
     # the grid's +u axis is world +y: the wall at u = 20 cells is at y = -2.0 + 2.0 = 0.0
     t, _ = cast(w.scene(), [[0.5, -1.0, 1.0]], [0.0, 1.0, 0.0])
     assert t[0] == pytest.approx(1.0, abs=1e-4)
@@ -227,6 +229,33 @@ def test_world_from_grid_merged_faces():
     # roof: 3 rows x 3 pieces; ground: 1 quad -> (2 + 6 + 9 + 1) quads
     assert w.triangle_count == 2 * (2 + 6 + 9 + 1)
     assert w.free_reachable((0.5, 0.1), 0.0).sum() == 400 - 108
+
+
+def test_unknown_pockets_in_free_space_are_floor(tmp_path):
+    """A SLAM map's unknown specks inside free space are floor, not pillars; unknown next to
+    a wall or on the edge, and pockets larger than `unknown_pocket_m2`, stay occupied."""
+    data = np.zeros((40, 60), dtype=np.int8)
+    data[[0, -1], :] = 100
+    data[:, [0, -1]] = 100
+    data[10, 10] = -1                                  # 1 cell
+    data[20:24, 20:25] = -1                            # 20 cells = 0.2 m^2
+    data[10:16, 40:46] = -1                            # 36 cells = 0.36 m^2: too large
+    data[30, 30] = 100
+    data[30, 31] = -1                                  # next to an occupied cell
+    data[0, 50] = -1                                   # on the edge
+    path = write_map_server(GridMap(data=data, resolution=0.1), tmp_path / 'specks.yaml')
+    w = load_world(path)
+    t = w.grid.data
+    assert t[10, 10] == 0 and (t[20:24, 20:25] == 0).all()
+    assert (t[10:16, 40:46] == 100).all() and t[30, 31] == 100 and t[0, 50] == 100
+    assert w.grid.meta['unknown_pocket_cells'] == 21
+    with open(path, 'a') as f:
+        f.write('unknown_pocket_m2: 0.0\n')
+    assert load_world(path).grid.data[10, 10] == 100
+    with open(path, 'a') as f:
+        f.write('unknown_pocket_m2: -1\n')
+    with pytest.raises(WorldFileError, match='unknown_pocket_m2'):
+        load_world(path)
 
 
 def test_open_map_is_closed_at_its_edge(tmp_path):
