@@ -3,6 +3,7 @@ the map; a path a robot drove to its end is kept as traversed space; bad clouds,
 paths are rejected by name; a SIGKILLed mapper resumes from disk (scans and traversed paths)."""
 import math
 import signal
+import time
 
 import numpy as np
 import pytest
@@ -36,7 +37,10 @@ def mapper(tmp_path_factory):
                     {'world_file': WORLD, 'use_sim_time': True})
         m = nodes.start('mapper_node', 'cps_planner.nodes.mapper_node',
                         {'out_dir': str(tmp / 'run'), 'use_sim_time': True,
-                         'origin_x': -2.0, 'origin_y': -2.0, 'width': 840, 'height': 640})
+                         'origin_x': -2.0, 'origin_y': -2.0, 'width': 840, 'height': 640,
+                         # child3: a driver only the test plays (world_node has two)
+                         'child_names': ['child1', 'child2', 'child3'],
+                         'driver_wait_s': 3.0})
         c = Client(dom)
         c.subscribe('/map', OccupancyGrid, qos.MAP)
         c.subscribe('/mapper/status', DiagnosticStatus, qos.STATUS)
@@ -145,3 +149,46 @@ def test_killed_mapper_resumes_every_scan(mapper):
     assert c.call(Trigger, '/mapper/save').success
     assert (tmp / 'run' / 'model.ply').stat().st_size > 1000
     assert (tmp / 'run' / 'map.yaml').exists()
+
+
+def _driver_status(goal_id: int, state: str) -> DiagnosticStatus:
+    from diagnostic_msgs.msg import KeyValue
+
+    msg = DiagnosticStatus(name='child3', hardware_id='test/child3', message=state)
+    msg.values = [KeyValue(key='state', value=state), KeyValue(key='goal_id', value=str(goal_id))]
+    return msg
+
+
+def test_scan_waits_for_the_drivers_of_earlier_goals(mapper):
+    """A scan stamped after a commanded goal waits until that goal's driver reports its end,
+    so the goal's traversed path is in the map before the scan, whichever topic DDS delivers
+    first (the map, and every plan on it, is the same in every run). A driver that never
+    reports is given up after driver_wait_s, with a warning."""
+    nodes, c, m, pose_pub, tmp = mapper
+    path_pub = c.publisher('/child3/cmd_path', Path, qos.COMMAND)
+    st_pub = c.publisher('/child3/driver_status', DiagnosticStatus, qos.STATUS)
+    c.wait_subscribers(path_pub)
+    c.wait_subscribers(st_pub)
+    # the restarted mapper holds no estimate (the topic's last one was the rejected NaN pose)
+    pose_pub.publish(pose_to_msg(22.0, 30.0, 0.0, 0.0, np.eye(6) * 1e-6, 'map', 1))
+    scans = _scans(c.messages('/mapper/status')[-1])
+    xy = np.array([[9.0, 10.0], [12.0, 10.0]])
+    path_pub.publish(path_to_msg(xy, 'map', stamp=9_000_000_000))
+    wait_for(lambda: 'child3: goal 9000000000 commanded' in m.log_text(), 15, 'goal seen')
+    assert c.call_until(Trigger, '/parent/laser/trigger').success
+    wait_for(lambda: "goals [('child3', 9000000000)]" in m.log_text(), 30, 'scan held')
+    time.sleep(1.0)                                          # well inside driver_wait_s
+    assert f'scan {scans + 1} merged' not in m.log_text()
+    st_pub.publish(_driver_status(9_000_000_000, 'arrived'))
+    c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == scans + 1)
+    log = m.log_text()
+    assert log.index('child3 arrived (goal 9000000000)') < log.index(f'scan {scans + 1} merged')
+    g = from_msg(c.messages('/map')[-1])
+    assert (g.value_at(np.linspace(9.0, 12.0, 7), np.full(7, 10.0)) == 0).all()
+    # a goal whose driver never reports: the scan goes in after driver_wait_s (3 s here)
+    path_pub.publish(path_to_msg(xy, 'map', stamp=10_000_000_000))
+    wait_for(lambda: 'child3: goal 10000000000 commanded' in m.log_text(), 15, 'goal seen')
+    assert c.call_until(Trigger, '/parent/laser/trigger').success
+    c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == scans + 2)
+    assert 'no final driver status for goal 10000000000 within 3.0 s' in m.log_text()
+    assert m.alive()

@@ -14,7 +14,11 @@ Traversed space: the mapper follows every robot's `/{robot}/cmd_path` and
 map (`Mapper.add_traversed`: a static world, so later hits there are scans placed a little off,
 which would otherwise close the doors the team came through). The path is written to
 `out_dir/traversed/` first and replayed on restart; it shows in the map published with the
-next scan.
+next scan. A scan waits (up to `driver_wait_s`, wall time) until every goal commanded before
+its stamp has a final driver status (arrived, failed, idle, or a newer goal), so the paths the
+team drove before it are in the map before the scan, in every run: DDS delivers the scan and
+the statuses on different topics, in an order that depends on timing, and the map (and every
+plan on it) used to depend on that order.
 """
 from __future__ import annotations
 
@@ -63,6 +67,8 @@ PARAMS = [
           'stay free, unless occupied when it drove (0: off), m', (0.0, 10.0)),
     Param('hit_depth_m', 0.0, 'an in-band return marks the cell this far behind it along '
           'its ray (a wall face on a cell boundary marks the wall cell), m', (0.0, 1.0)),
+    Param('driver_wait_s', 5.0, 'wall seconds a scan waits for the drivers to report the '
+          'goals commanded before it (their traversed paths go in first)', (0.0, 600.0)),
     Param('out_dir', '', 'folder for scans/, model.ply and map.yaml (empty: memory only)'),
     Param('model_max_points', 200000, 'points in the /mapper/model preview', (0, 10000000)),
 ]
@@ -98,14 +104,19 @@ class MapperNode(Node):
                                  topic('/{parent}/laser/points').name_for(parent=p.parent_name),
                                  self.on_scan, qos.SCAN)
         self.goal_paths: dict = {}                     # robot -> {goal_id: (N, 3) path}
+        # robot -> {goal id (ns): wall time its cmd_path came} with no final driver status
+        # yet: a scan stamped after such a goal waits for it (see `integrate`)
+        self.outstanding: dict = {}
         for r in [p.parent_name, *p.child_names]:
             self.goal_paths[r] = {}
+            self.outstanding[r] = {}
             self.create_subscription(PathMsg, topic('/{robot}/cmd_path').name_for(robot=r),
                                      lambda msg, r=r: self.on_cmd_path(r, msg), qos.COMMAND)
             self.create_subscription(DiagnosticStatus,
                                      topic('/{robot}/driver_status').name_for(robot=r),
                                      lambda msg, r=r: self.on_driver(r, msg), qos.STATUS)
         self.create_service(Trigger, SERVICES['/mapper/save'].name, self.on_save)
+        self.create_timer(0.25, self.retry_pending)
         self.publish()
         n = len(self.core.scan_records)
         self.get_logger().info(
@@ -130,8 +141,10 @@ class MapperNode(Node):
     def on_scan(self, msg):
         stamp = stamp_to_ns(msg.header.stamp)
         scan_id = f'{stamp:020d}'
-        if any(r.scan_id == scan_id for r in self.core.scan_records):
-            self.get_logger().info(f'scan {scan_id} already merged (replay): kept once')
+        if any(r.scan_id == scan_id for r in self.core.scan_records) or any(
+                q[0] == scan_id for q in self.pending):
+            self.get_logger().info(f'scan {scan_id} already merged or held (replay): kept '
+                                   'once')
             return
         if msg.header.frame_id != self.laser_frame:
             self.get_logger().error(f'scan {scan_id} rejected: header.frame_id '
@@ -162,11 +175,16 @@ class MapperNode(Node):
         paths[goal_id] = xy
         while len(paths) > 20:                         # the latest goals of each robot
             paths.pop(next(iter(paths)))
+        self.outstanding[robot][int(goal_id)] = time.monotonic()
+        self.get_logger().info(f'{robot}: goal {goal_id} commanded ({len(xy)} poses); kept '
+                               'as traversed space when its driver reports it arrived')
 
     def on_driver(self, robot: str, msg):
         v = {kv.key: kv.value for kv in msg.values}
         goal_id = v.get('goal_id', '')
+        self.settle_goals(robot, goal_id, v.get('state', ''))
         if v.get('state') != 'arrived' or (robot, goal_id) in self.core.traversals:
+            self.retry_pending()
             return
         xy = self.goal_paths[robot].pop(goal_id, None)
         if xy is None or len(xy) == 0:
@@ -179,6 +197,44 @@ class MapperNode(Node):
             return
         self.get_logger().info(f'{robot} arrived (goal {goal_id}): {len(xy)} poses, {n} cells '
                                f'within {self.p.traversed_radius_m} m kept free')
+        self.retry_pending()
+
+    def settle_goals(self, robot: str, goal_id: str, state: str):
+        """A driver status: the goals it supersedes (older ids) are over, and its own goal
+        too when the state is final (arrived, failed, idle)."""
+        try:
+            g = int(goal_id)
+        except ValueError:
+            return
+        out = self.outstanding[robot]
+        for k in [k for k in out if k < g or (k == g and state in ('arrived', 'failed',
+                                                                    'idle'))]:
+            del out[k]
+
+    def waiting_goals(self, stamp: int) -> list:
+        """(robot, goal id) commanded before `stamp` whose driver has not reported its end;
+        goals waited for longer than driver_wait_s are given up (logged)."""
+        now = time.monotonic()
+        out = []
+        for robot, goals in self.outstanding.items():
+            for g, t in list(goals.items()):
+                if g >= stamp:
+                    continue
+                if now - t > self.p.driver_wait_s:
+                    del goals[g]
+                    self.get_logger().warning(
+                        f'{robot}: no final driver status for goal {g} within '
+                        f'{self.p.driver_wait_s} s; scans after it are merged without its '
+                        'traversed path')
+                    continue
+                out.append((robot, g))
+        return out
+
+    def retry_pending(self):
+        if self.pending:
+            waiting, self.pending = self.pending, []
+            for scan in waiting:
+                self.integrate(*scan, quiet=True)
 
     def pose_at(self, stamp_ns: int):
         best = None
@@ -187,12 +243,25 @@ class MapperNode(Node):
                 best = (t, pose)
         return None if best is None else best[1]
 
-    def integrate(self, scan_id: str, stamp: int, pts):
+    def integrate(self, scan_id: str, stamp: int, pts, quiet: bool = False):
         pose = self.pose_at(stamp)
         if pose is None:
             self.pending.append((scan_id, stamp, pts))
-            self.get_logger().warning(f'scan {scan_id}: no parent estimate stamped at or before '
-                                      f'{stamp} yet; holding it ({len(self.pending)} waiting)')
+            if not quiet:
+                self.get_logger().warning(
+                    f'scan {scan_id}: no parent estimate stamped at or before {stamp} yet; '
+                    f'holding it ({len(self.pending)} waiting)')
+            return
+        # the drivers' final statuses of the goals commanded before the scan first: their
+        # traversed paths then go into the map before the scan, whatever order DDS
+        # delivers the topics in (the map, and every plan on it, is the same run to run)
+        goals = self.waiting_goals(stamp)
+        if goals:
+            self.pending.append((scan_id, stamp, pts))
+            if not quiet:
+                self.get_logger().info(
+                    f'scan {scan_id}: holding it until the drivers report the end of goals '
+                    f'{goals}')
             return
         x, y, z, yaw = pose
         try:
