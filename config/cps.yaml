@@ -23,8 +23,8 @@ world_node:
     marker_height_m: 0.6  # child marker height above ground in m [0.0, 10.0]
     robot_collisions: false  # stop a robot that would touch another robot
     flying_children: false  # children fly (ignore 2D obstacles, keep line of sight)
-    sim_rate: 200.0  # simulated seconds per wall second [0.1, 1000.0]
-    tick_hz: 50.0  # wall-clock update rate in Hz [1.0, 1000.0]
+    sim_rate: 300.0  # simulated seconds per wall second [0.1, 1000.0]
+    tick_hz: 75.0  # wall-clock update rate in Hz (sim_rate / tick_hz simulated seconds per step) [1.0, 1000.0]
     status_period_s: 1.0  # wall period of status/truth republishing in s [0.05, 60.0]
 
 total_station_node:
@@ -86,6 +86,7 @@ mapper_node:
     free_max_range_m: 30.0  # cells farther from the scanner are not freed, m [0.1, 1000.0]
     traversed_radius_m: 0.4  # cells this close to a path a robot drove to its end stay free, unless occupied when it drove (0: off), m [0.0, 10.0]
     hit_depth_m: 0.0  # an in-band return marks the cell this far behind it along its ray (a wall face on a cell boundary marks the wall cell), m [0.0, 1.0]
+    driver_wait_s: 5.0  # wall seconds a scan waits for the drivers to report the goals commanded before it (their traversed paths go in first) [0.0, 600.0]
     out_dir: ''  # folder for scans/, model.ply and map.yaml (empty: memory only)
     model_max_points: 200000  # points in the /mapper/model preview [0, 10000000]
 

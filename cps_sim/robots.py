@@ -270,6 +270,10 @@ class Robot:
                 dx, dy = tx - self.x, ty - self.y
                 dist = math.hypot(dx, dy)
                 if dist <= _EPS_M:
+                    # on the waypoint, exactly: where a robot stops must not depend on how
+                    # the wall-clock ticks cut its drive (that was 1e-12 m in the truth, and
+                    # plans came out different run to run)
+                    self.x, self.y = float(tx), float(ty)
                     self._next += 1
                     continue
                 t = self._turn_towards(math.atan2(dy, dx), t)
@@ -295,11 +299,17 @@ class Robot:
                     float(wrap_angle(self._final_yaw - self.yaw))) > _EPS_RAD:
                 t = self._turn_towards(self._final_yaw, t)
             else:
-                self._clear('arrived', self.goal_id, '')
+                self._arrive()
         if self.state == 'moving' and self._next >= len(self._path) and (
                 self._final_yaw is None
                 or abs(float(wrap_angle(self._final_yaw - self.yaw))) <= _EPS_RAD):
-            self._clear('arrived', self.goal_id, '')
+            self._arrive()
+
+    def _arrive(self):
+        """At the last waypoint (exactly, see `advance`) and heading: the final yaw exactly."""
+        if self._final_yaw is not None:
+            self.yaw = self._final_yaw
+        self._clear('arrived', self.goal_id, '')
 
 
 # -- team -----------------------------------------------------------------------------------

@@ -42,8 +42,9 @@ PARAMS = [
     Param('marker_height_m', 0.6, 'child marker height above ground in m', (0.0, 10.0)),
     Param('robot_collisions', False, 'stop a robot that would touch another robot'),
     Param('flying_children', False, 'children fly (ignore 2D obstacles, keep line of sight)'),
-    Param('sim_rate', 200.0, 'simulated seconds per wall second', (0.1, 1000.0)),
-    Param('tick_hz', 50.0, 'wall-clock update rate in Hz', (1.0, 1000.0)),
+    Param('sim_rate', 300.0, 'simulated seconds per wall second', (0.1, 1000.0)),
+    Param('tick_hz', 75.0, 'wall-clock update rate in Hz (sim_rate / tick_hz simulated '
+          'seconds per step)', (1.0, 1000.0)),
     Param('status_period_s', 1.0, 'wall period of status/truth republishing in s', (0.05, 60.0)),
 ]
 
