@@ -173,6 +173,7 @@ class Robot:
         self.rotation_rad = 0.0
         self._path = np.empty((0, 2))
         self._next = 0
+        self._leg_from = (self.x, self.y)    # where the current leg started
         self._final_yaw: float | None = None
 
     # -- pose ------------------------------------------------------------------------------
@@ -213,6 +214,7 @@ class Robot:
             final_yaw = float(wrap_angle(check_finite('final_yaw', final_yaw)))
         self._path = p.copy()
         self._next = 0
+        self._leg_from = (self.x, self.y)
         if p.shape[0] >= 2 and math.hypot(p[0, 0] - self.x, p[0, 1] - self.y) <= START_TOL_M:
             self._next = 1
         self._final_yaw = final_yaw
@@ -271,12 +273,17 @@ class Robot:
                 dist = math.hypot(dx, dy)
                 if dist <= _EPS_M:
                     # on the waypoint, exactly: where a robot stops must not depend on how
-                    # the wall-clock ticks cut its drive (that was 1e-12 m in the truth, and
-                    # plans came out different run to run)
+                    # the wall-clock ticks cut its drive (the truth differed by 1e-12 m and
+                    # 1e-10 rad, and plans came out different run to run)
                     self.x, self.y = float(tx), float(ty)
+                    self._leg_from = (self.x, self.y)
                     self._next += 1
                     continue
-                t = self._turn_towards(math.atan2(dy, dx), t)
+                # the heading of the leg, not of where the last tick left the robot on it
+                lx, ly = self._leg_from
+                heading = math.atan2(ty - ly, tx - lx) if math.hypot(tx - lx, ty - ly) > \
+                    _EPS_M else math.atan2(dy, dx)
+                t = self._turn_towards(heading, t)
                 if t <= 0.0:
                     break
                 reach = self.speed_mps * t >= dist
@@ -294,6 +301,7 @@ class Robot:
                     self.fail(reason)
                     return
                 if reach:
+                    self._leg_from = (self.x, self.y)
                     self._next += 1
             elif self._final_yaw is not None and abs(
                     float(wrap_angle(self._final_yaw - self.yaw))) > _EPS_RAD:

@@ -54,6 +54,27 @@ def test_l_path_arrives_with_travel_distance():
     assert [c.state for c in t.children] == ['idle', 'idle']
 
 
+@pytest.mark.parametrize('cut', [0.0, 4e-10, 9e-10])
+def test_where_a_robot_stops_does_not_depend_on_the_ticks(cut):
+    """A drive cut so that one tick ends within 1e-9 m of a waypoint (or 1e-9 rad of the
+    final heading) ends on it exactly, as an uncut drive does: the truth (and all that is
+    measured of it) is the same however the wall clock ticks."""
+    for final_yaw in (1.0, None):
+        ends = []
+        for steps in ([100.0], [6.0 - cut, 100.0], [6.0 - cut, 5.0 - cut, 100.0],
+                      [0.7, 1.3, 2.9, 0.1, 100.0]):
+            t = team(room_grid(), [(2.0, 2.0, 0.0)] + FAR_CHILDREN)
+            p = t.parent
+            p.follow([[2.0, 2.0], [8.3, 2.1], [8.1, 7.7]], goal_id='g', final_yaw=final_yaw)
+            for dt in steps:
+                t.step(dt)
+            assert p.state == 'arrived'
+            ends.append((p.x, p.y, p.yaw))
+        assert ends[0][:2] == (8.1, 7.7)
+        assert ends[0][2] == (1.0 if final_yaw else math.atan2(7.7 - 2.1, 8.1 - 8.3))
+        assert all(e == ends[0] for e in ends)              # bit for bit
+
+
 def test_final_yaw_and_status_values():
     t = team(room_grid(), [(2.0, 2.0, 0.0)] + FAR_CHILDREN)
     t.parent.follow([[4.0, 2.0]], goal_id='7', final_yaw=-math.pi / 2)
