@@ -40,7 +40,7 @@ def mapper(tmp_path_factory):
                          'origin_x': -2.0, 'origin_y': -2.0, 'width': 840, 'height': 640,
                          # child3: a driver only the test plays (world_node has two)
                          'child_names': ['child1', 'child2', 'child3'],
-                         'driver_wait_s': 3.0})
+                         'driver_wait_s': 6.0})
         c = Client(dom)
         c.subscribe('/map', OccupancyGrid, qos.MAP)
         c.subscribe('/mapper/status', DiagnosticStatus, qos.STATUS)
@@ -162,8 +162,8 @@ def _driver_status(goal_id: int, state: str) -> DiagnosticStatus:
 def test_scan_waits_for_the_drivers_of_earlier_goals(mapper):
     """A scan stamped after a commanded goal waits until that goal's driver reports its end,
     so the goal's traversed path is in the map before the scan, whichever topic DDS delivers
-    first (the map, and every plan on it, is the same in every run). A driver that never
-    reports is given up after driver_wait_s, with a warning."""
+    first (the map, and every plan on it, is the same in every run). A scan that has waited
+    driver_wait_s for a driver that never reports goes in, with a warning."""
     nodes, c, m, pose_pub, tmp = mapper
     path_pub = c.publisher('/child3/cmd_path', Path, qos.COMMAND)
     st_pub = c.publisher('/child3/driver_status', DiagnosticStatus, qos.STATUS)
@@ -177,7 +177,7 @@ def test_scan_waits_for_the_drivers_of_earlier_goals(mapper):
     wait_for(lambda: 'child3: goal 9000000000 commanded' in m.log_text(), 15, 'goal seen')
     assert c.call_until(Trigger, '/parent/laser/trigger').success
     wait_for(lambda: "goals [('child3', 9000000000)]" in m.log_text(), 30, 'scan held')
-    time.sleep(1.0)                                          # well inside driver_wait_s
+    time.sleep(1.0)                                          # well inside driver_wait_s (6 s)
     assert f'scan {scans + 1} merged' not in m.log_text()
     st_pub.publish(_driver_status(9_000_000_000, 'arrived'))
     c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == scans + 1)
@@ -185,10 +185,10 @@ def test_scan_waits_for_the_drivers_of_earlier_goals(mapper):
     assert log.index('child3 arrived (goal 9000000000)') < log.index(f'scan {scans + 1} merged')
     g = from_msg(c.messages('/map')[-1])
     assert (g.value_at(np.linspace(9.0, 12.0, 7), np.full(7, 10.0)) == 0).all()
-    # a goal whose driver never reports: the scan goes in after driver_wait_s (3 s here)
+    # a goal whose driver never reports: the scan goes in after driver_wait_s (6 s here)
     path_pub.publish(path_to_msg(xy, 'map', stamp=10_000_000_000))
     wait_for(lambda: 'child3: goal 10000000000 commanded' in m.log_text(), 15, 'goal seen')
     assert c.call_until(Trigger, '/parent/laser/trigger').success
     c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == scans + 2)
-    assert 'no final driver status for goal 10000000000 within 3.0 s' in m.log_text()
+    assert 'no final driver status for goal 10000000000 within 6.0 s' in m.log_text()
     assert m.alive()

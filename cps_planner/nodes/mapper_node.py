@@ -107,6 +107,7 @@ class MapperNode(Node):
         # robot -> {goal id (ns): wall time its cmd_path came} with no final driver status
         # yet: a scan stamped after such a goal waits for it (see `integrate`)
         self.outstanding: dict = {}
+        self.held_since: dict = {}                     # scan id -> when it began to wait
         for r in [p.parent_name, *p.child_names]:
             self.goal_paths[r] = {}
             self.outstanding[r] = {}
@@ -211,16 +212,17 @@ class MapperNode(Node):
                                                                     'idle'))]:
             del out[k]
 
-    def waiting_goals(self, stamp: int) -> list:
+    def waiting_goals(self, stamp: int, since: float) -> list:
         """(robot, goal id) commanded before `stamp` whose driver has not reported its end;
-        goals waited for longer than driver_wait_s are given up (logged)."""
+        when the scan has waited (since `since`, monotonic s) longer than driver_wait_s,
+        they are given up (logged)."""
         now = time.monotonic()
         out = []
         for robot, goals in self.outstanding.items():
             for g, t in list(goals.items()):
                 if g >= stamp:
                     continue
-                if now - t > self.p.driver_wait_s:
+                if now - since > self.p.driver_wait_s:
                     del goals[g]
                     self.get_logger().warning(
                         f'{robot}: no final driver status for goal {g} within '
@@ -255,7 +257,8 @@ class MapperNode(Node):
         # the drivers' final statuses of the goals commanded before the scan first: their
         # traversed paths then go into the map before the scan, whatever order DDS
         # delivers the topics in (the map, and every plan on it, is the same run to run)
-        goals = self.waiting_goals(stamp)
+        since = self.held_since.setdefault(scan_id, time.monotonic())
+        goals = self.waiting_goals(stamp, since)
         if goals:
             self.pending.append((scan_id, stamp, pts))
             if not quiet:
@@ -263,6 +266,7 @@ class MapperNode(Node):
                     f'scan {scan_id}: holding it until the drivers report the end of goals '
                     f'{goals}')
             return
+        self.held_since.pop(scan_id, None)
         x, y, z, yaw = pose
         try:
             rec = self.core.add_scan(pts, (x, y, z + self.p.laser_height_m, yaw), stamp,
