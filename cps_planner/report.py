@@ -7,6 +7,21 @@ from pathlib import Path
 import numpy as np
 
 
+def draw_grid(ax, grid, image: np.ndarray, **imshow_kw):
+    """imshow of `image` ((h, w) or (h, w, 4), row 0 at the grid's origin) where the grid's
+    cells lie in the world frame: its extent in the grid's own frame, turned by
+    `origin_yaw` about the origin (a map_server origin [x, y, yaw] with yaw != 0 otherwise
+    comes out axis-aligned over the rotated map's bounding box). Returns the AxesImage."""
+    from matplotlib.transforms import Affine2D
+
+    ox, oy = grid.origin_x, grid.origin_y
+    ext = [ox, ox + grid.width * grid.resolution, oy, oy + grid.height * grid.resolution]
+    im = ax.imshow(image, origin='lower', extent=ext, interpolation='nearest', **imshow_kw)
+    if grid.origin_yaw != 0.0:
+        im.set_transform(Affine2D().rotate_around(ox, oy, grid.origin_yaw) + ax.transData)
+    return im
+
+
 def write_report(out: Path, world, metrics: dict, grid=None) -> Path:
     import matplotlib
     matplotlib.use('Agg')
@@ -20,14 +35,12 @@ def write_report(out: Path, world, metrics: dict, grid=None) -> Path:
     truth = world.grid
     x0, y0, x1, y1 = truth.bounds_xy()
     fig, ax = plt.subplots(figsize=(10, 10 * (y1 - y0) / max(x1 - x0, 1e-9) + 1.0))
-    ax.imshow(np.where(truth.data >= 65, 0.55, 1.0), origin='lower', cmap='gray', vmin=0,
-              vmax=1, extent=[x0, x1, y0, y1], interpolation='nearest')
+    draw_grid(ax, truth, np.where(truth.data >= 65, 0.55, 1.0), cmap='gray', vmin=0, vmax=1)
     if grid is not None:
-        gx0, gy0, gx1, gy1 = grid.bounds_xy()
         rgba = np.zeros(grid.data.shape + (4,))
         rgba[grid.data == 0] = (0.55, 0.8, 1.0, 0.55)      # observed free
         rgba[grid.data >= 65] = (0.8, 0.1, 0.1, 0.9)       # observed occupied
-        ax.imshow(rgba, origin='lower', extent=[gx0, gx1, gy0, gy1], interpolation='nearest')
+        draw_grid(ax, grid, rgba)
     tracks = metrics.get('tracks', {})
     colours = ['tab:green', 'tab:orange', 'tab:purple', 'tab:brown', 'tab:pink', 'tab:olive']
     names = sorted({k.split('/')[-2] for k in tracks})
