@@ -34,7 +34,7 @@ def write_report(out: Path, world, metrics: dict, grid=None) -> Path:
         grid = read_map_server(out / 'map.yaml')
     truth = world.grid
     x0, y0, x1, y1 = truth.bounds_xy()
-    fig, ax = plt.subplots(figsize=(10, 10 * (y1 - y0) / max(x1 - x0, 1e-9) + 1.0))
+    fig, ax = plt.subplots(figsize=(12, 10 * (y1 - y0) / max(x1 - x0, 1e-9) + 1.0))
     draw_grid(ax, truth, np.where(truth.data >= 65, 0.55, 1.0), cmap='gray', vmin=0, vmax=1)
     if grid is not None:
         rgba = np.zeros(grid.data.shape + (4,))
@@ -66,10 +66,11 @@ def write_report(out: Path, world, metrics: dict, grid=None) -> Path:
     ax.set_title(f"{world.name}: {metrics.get('scans', 0)} scans, coverage "
                  f"{metrics.get('coverage', 0):.3f}, parent {metrics.get('parent_travel_m', 0):.0f}"
                  f" m, error {metrics.get('final_parent_error_m', float('nan')) * 1e3:.1f} mm")
-    ax.legend(loc='upper right', fontsize=8, framealpha=0.8)
+    # outside the map, on the right: inside it hid the stations and tracks in its corner
+    ax.legend(loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=8, framealpha=0.8)
     ax.set_aspect('equal')
     fig.tight_layout()
     path = out / 'report.png'
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches='tight')
     plt.close(fig)
     return path
