@@ -108,6 +108,7 @@ parent_planner_node:
     final_k_max: 96  # before "nothing left to see" with k_max clusters, the band is clustered again with up to this many [1, 10000]
     min_candidates: 5  # fewer eligible candidates than this with k_max clusters: the band is clustered again with up to final_k_max and the new candidates are offered after the others (0: never) [0, 1000]
     min_fragment_m: 0.5  # border fragments shorter than this are ignored, m [0.0, 100.0]
+    split_fragments: true  # before "nothing left to see", every border fragment gets a candidate of its own (K-means clusters split by fragment; off: the paper's clustering only)
 
 child_planner_node:
   ros__parameters:

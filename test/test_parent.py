@@ -211,9 +211,9 @@ def test_capped_clusters_checked_again_before_nothing_left():
     may see little while one of the fragments still hides a lot."""
     known, start = _two_frontiers()
 
-    def plan(k_max, final_k_max, min_gain):
+    def plan(k_max, final_k_max, min_gain):      # the clustering alone, no fragment split
         return ParentPlanner(ParentParams(
-            min_gain_cells=min_gain, final_k_max=final_k_max,
+            min_gain_cells=min_gain, final_k_max=final_k_max, split_fragments=False,
             frontier=FrontierParams(k_max=k_max))).plan(known, start, seed=0)
     wide = plan(8, 8, 0.0)
     one = plan(1, 1, 0.0)
@@ -232,6 +232,54 @@ def test_capped_clusters_checked_again_before_nothing_left():
     assert checked.stages_ms['frontier_final'] > 0
     # a cap that was not reached is not checked again
     assert 'frontier_final' not in plan(8, 96, 1e9).stages_ms
+
+
+def test_every_fragment_gets_a_candidate_before_nothing_left():
+    """One K-means cluster for both borders of the corridor (k_max 1, no finer clustering):
+    its centroid's cell sees little. Before "nothing left to see" the cluster is split by
+    border fragment, each piece gets a candidate, and the east one (46 m unseen behind it)
+    is chosen; without the split the plan ends."""
+    known, start = _two_frontiers()
+
+    def plan(split, min_gain):
+        return ParentPlanner(ParentParams(
+            min_gain_cells=min_gain, final_k_max=1, split_fragments=split,
+            frontier=FrontierParams(k_max=1))).plan(known, start, seed=0)
+    one = plan(False, 0.0)
+    assert one.frontier.k == 1 and one.frontier.n_fragments_kept == 2
+    gate = float(one.new_cells.max()) + 100.0
+    assert plan(False, gate).done
+    split = plan(True, gate)
+    assert not split.done, split.reason
+    assert split.stages_ms['frontier_fragments'] > 0
+    xs = split.candidates_xy[:, 0]
+    assert ((xs > 4.0) & (xs < 5.6)).any() and ((xs > 12.4) & (xs < 14.0)).any()
+    assert 12.4 < split.target_xy[0] < 14.0 and split.target.new_cells >= gate
+    assert 'frontier_fragments' not in plan(True, 0.0).stages_ms   # only when nothing left
+
+
+def test_fragment_candidates_are_on_the_side_of_the_wall_that_sees_the_border():
+    """Two 1.5 m channels side by side, a 1-cell wall between them; the west channel is
+    known only in its south half, the east one whole. The band around the west channel's
+    border reaches through the wall into the east channel; the fragment's candidate must lie
+    in the west channel (seen from the east one the border is behind the wall)."""
+    from cps_planner.core.frontier import find_frontier, fragment_candidates, FrontierParams
+    from cps_planner.core.maps import analyze, MapParams
+
+    d = np.full((120, 60), 100, np.int8)
+    d[5:115, 5:20] = 0           # west channel x 0.5-2.0 m
+    d[5:115, 21:36] = 0          # east channel x 2.1-3.6 m (wall column at x 2.0-2.1 m)
+    d[5:25, 5:36] = 0            # joined at the south end (2 m)
+    d[60:115, 5:20] = -1         # the west channel's north half unseen
+    g = GridMap(data=d, resolution=0.1)
+    ana = analyze(g, MapParams(robot_radius_m=0.3))
+    labels, _ = ana.labels()
+    reach = labels == labels[20, 28]
+    fr = find_frontier(ana, reach, FrontierParams(k_max=1, band_m=1.5), seed=0)
+    west = fr.samples_ij[:, 0] < 20
+    assert west.any() and (~west).any()          # the band reaches both channels
+    c = fragment_candidates(fr)
+    assert c.shape[0] >= 1 and np.all(c[:, 0] < 20), c
 
 
 def test_scanned_stations_are_not_chosen_again():

@@ -89,6 +89,12 @@ class Frontier:
     k: int
     analysis: MapAnalysis | None = field(default=None, repr=False, compare=False)
     fragments: tuple = field(default=(), repr=False, compare=False)   # (flat index, label)
+    # (N,) fragment label (from 1) and (N, 2) cell (i, j) of each sample's nearest kept
+    # border cell
+    sample_fragment: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64),
+                                        repr=False, compare=False)
+    sample_border_ij: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64),
+                                         repr=False, compare=False)
 
     @property
     def empty(self) -> bool:
@@ -225,12 +231,14 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     none = np.zeros((0, 2), np.int64)
 
     def result(samples=none, clusters=np.zeros(0, np.int64), cents=np.zeros((0, 2)),
-               cands=none, k=0, used=0.0):
+               cands=none, k=0, used=0.0, sample_frag=np.zeros(0, np.int64),
+               sample_border=none):
         return Frontier(border=border, n_fragments=n_frag,
                         n_fragments_kept=n_kept, border_length_m=border_len,
                         clustered_length_m=used, samples_ij=samples, sample_cluster=clusters,
                         centroids_uv=cents, candidates_ij=cands, k=k, analysis=analysis,
-                        fragments=fragments)
+                        fragments=fragments, sample_fragment=sample_frag,
+                        sample_border_ij=sample_border)
 
     if n_kept == 0:
         return result()
@@ -270,7 +278,9 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     s_ij, idx = s_ij[:ok.size][ok][:p.n_samples], np.concatenate(idxs)[ok][:p.n_samples]
     if s_ij.shape[0] == 0:
         return result()
-    frag = unique_ints(flab[kept][idx])
+    sample_frag = flab[kept][idx].astype(np.int64)
+    sample_border = np.stack([bi[idx], bj[idx]], axis=1).astype(np.int64)
+    frag = unique_ints(sample_frag)
     used = float(length[frag].sum())
     k = max(frag.size, int(round(used / p.cluster_length_m)))
     k = int(min(max(k, 1), p.k_max, s_ij.shape[0]))
@@ -289,4 +299,48 @@ def find_frontier(analysis: MapAnalysis, reachable: np.ndarray,
     cands = np.array(cands, dtype=np.int64).reshape(-1, 2)
     _, first = np.unique(cands, axis=0, return_index=True)
     cands = cands[np.sort(first)]
-    return result(s_ij, cl.astype(np.int64), cents, cands, k, used)
+    return result(s_ij, cl.astype(np.int64), cents, cands, k, used, sample_frag,
+                  sample_border)
+
+
+def fragment_candidates(fr: Frontier) -> np.ndarray:
+    """(K, 2) candidate cells with every border fragment in its own cluster: each K-means
+    cluster of `fr` split by the fragment of its samples' nearest border cells, and each
+    piece's sample nearest to the piece's mean (first-seen order of the pieces, unique).
+    K-means may give two fragments one centroid even with k >= their number (a short
+    fragment's samples join a long neighbour's cluster), and the centroid's cell may see
+    nothing of the other one; this gives every fragment that has band samples a candidate
+    of its own. Only samples that see their nearest border cell (the straight segment
+    crosses no occupied cell) count: the band reaches through thin walls, and a point
+    behind one sees nothing of the fragment. Empty when `fr` has no such samples."""
+    s = fr.samples_ij
+    none = np.zeros((0, 2), np.int64)
+    if s.shape[0] == 0 or fr.sample_fragment.shape[0] != s.shape[0] or fr.analysis is None:
+        return none
+    sees = _sees(fr.analysis.occupied, s, fr.sample_border_ij)
+    s, frag, clus = s[sees], fr.sample_fragment[sees], fr.sample_cluster[sees]
+    if s.shape[0] == 0:
+        return none
+    key = clus.astype(np.int64) * (int(frag.max()) + 1) + frag
+    _, first, piece = np.unique(key, return_index=True, return_inverse=True)
+    n = first.size
+    cnt = np.bincount(piece, minlength=n).astype(float)
+    mean = np.stack([np.bincount(piece, s[:, c] + 0.5, n) / cnt for c in (0, 1)], axis=1)
+    d2 = ((s + 0.5 - mean[piece]) ** 2).sum(axis=1)
+    order = np.lexsort((d2, piece))                 # per piece, the nearest sample first
+    head = order[np.concatenate([[True], piece[order][1:] != piece[order][:-1]])]
+    cands = s[head[np.argsort(first)]]              # the pieces in first-seen order
+    _, u = np.unique(cands, axis=0, return_index=True)
+    return cands[np.sort(u)]
+
+
+def _sees(blocked: np.ndarray, a_ij: np.ndarray, b_ij: np.ndarray) -> np.ndarray:
+    """(N,) bool: the segment between the centres of cells a_ij[n] and b_ij[n] ((N, 2) i, j)
+    crosses no `blocked` cell (sampled every quarter cell, both ends included)."""
+    d = (b_ij - a_ij).astype(float)
+    n = int(np.ceil(np.abs(d).max() * 4)) + 1 if d.size else 1
+    t = np.linspace(0.0, 1.0, max(n, 2))
+    pts = a_ij[:, None, :] + 0.5 + t[None, :, None] * d[:, None, :]     # (N, T, 2)
+    ii = np.clip(np.floor(pts[..., 0]).astype(np.int64), 0, blocked.shape[1] - 1)
+    jj = np.clip(np.floor(pts[..., 1]).astype(np.int64), 0, blocked.shape[0] - 1)
+    return ~blocked[jj, ii].any(axis=1)

@@ -17,7 +17,13 @@ border, no reachable border band, or nothing left to see) the plan says `done=Tr
 cluster count is capped at `frontier.k_max` to bound a cycle's cost; before it says "nothing
 left to see" with the cap reached, the planner clusters the band again with up to
 `final_k_max` clusters and scores those candidates (a long border late in a campaign has more
-fragments than the cap, and one centroid for several fragments may see nothing new).
+fragments than the cap, and one centroid for several fragments may see nothing new). If still
+nothing is left to see (and `split_fragments`, the default), each cluster is split by the
+border fragments its band points are nearest to, and each piece's point nearest to its mean
+(of the points that see their border cell) is scored as well
+(`frontier.fragment_candidates`): K-means gives a short fragment's points to a long
+neighbour's cluster even below the cap, and without this a campaign can end with a whole
+unseen corridor behind one such fragment.
 When fewer than `min_candidates` candidates are eligible with the cap reached, the finer
 clustering's other candidates are added as *reserve* candidates (`ParentPlan.reserve`),
 ranked after the first clustering's: the child half tries them only when none of those can be
@@ -38,7 +44,8 @@ import numpy as np
 
 from cps_msgs_py.errors import FieldError
 from cps_msgs_py.grid import GridMap
-from cps_planner.core.frontier import find_frontier, Frontier, FrontierParams
+from cps_planner.core.frontier import (find_frontier, fragment_candidates, Frontier,
+                                       FrontierParams)
 from cps_planner.core.gain import expected_new_cells, GainParams, GainResult
 from cps_planner.core.geodesic import auto_factor, geodesic, GeodesicField
 from cps_planner.core.maps import analyze, MapAnalysis, MapParams
@@ -70,6 +77,7 @@ class ParentParams:
     final_k_max: int = 96           # cluster cap of the check before "nothing left to see"
     min_candidates: int = 5         # fewer eligible at the cap: reserve candidates (0: never)
     rescan_radius_m: float = 0.5    # candidates this close to a scan station are not chosen
+    split_fragments: bool = True    # before "nothing left to see": a candidate per fragment
     # (L enters Eq. 1 only as alpha / L; accuracy of the coarse factors: geodesic.py)
     map: MapParams = field(default_factory=MapParams)
     frontier: FrontierParams = field(default_factory=FrontierParams)
@@ -85,6 +93,8 @@ class ParentParams:
         _check('final_k_max', self.final_k_max, lo=1, integer=True)
         _check('min_candidates', self.min_candidates, integer=True)
         _check('rescan_radius_m', self.rescan_radius_m)
+        if not isinstance(self.split_fragments, (bool, np.bool_)):
+            raise PlanningError('split_fragments', self.split_fragments, 'must be a bool')
         m = self.map
         _check('map.robot_radius_m', m.robot_radius_m)
         f = self.frontier
@@ -308,6 +318,22 @@ class ParentPlanner:
                             'new_cells', 'score', 'eligible'):
                     terms[key] = np.concatenate([terms[key], extra[key]])
                 terms['reserve'] = np.arange(cands.shape[0] + more.shape[0]) >= cands.shape[0]
+                cands = np.concatenate([cands, more])
+        if terms['target'] is None and p.split_fragments:
+            # nothing left to see from these candidates: before saying so, give every border
+            # fragment a candidate of its own (one K-means cluster may span two fragments
+            # and its centroid see nothing of one of them)
+            more = fragment_candidates(fr)
+            w = ana.grid.width
+            more = more[~np.isin(more[:, 1] * w + more[:, 0], cands[:, 1] * w + cands[:, 0])]
+            lap('frontier_fragments')
+            if more.shape[0]:
+                extra = score_all(more)
+                for key in ('reachable', 'potential_per_m', 'clearance_m', 'travel_m',
+                            'new_cells', 'score', 'eligible'):
+                    terms[key] = np.concatenate([terms[key], extra[key]])
+                if extra['target'] is not None:
+                    terms['target'] = cands.shape[0] + extra['target']
                 cands = np.concatenate([cands, more])
         target = terms['target']
         reason = '' if target is not None else \

@@ -82,6 +82,9 @@ PARENT = SHARED + [
           'after the others (0: never)', (0, 1000)),
     Param('min_fragment_m', 0.5, 'border fragments shorter than this are ignored, m',
           (0.0, 100.0)),
+    Param('split_fragments', True, 'before "nothing left to see", every border fragment gets '
+          'a candidate of its own (K-means clusters split by fragment; off: the paper\'s '
+          'clustering only)'),
 ]
 CHILD = SHARED + [
     Param('child_strategy', 'error_aware', "error_aware | eq2 | random | angle_only | "
@@ -130,7 +133,7 @@ def build_planner(p, child: bool) -> CpsPlanner:
         parent = ParentParams(
             alpha=p.alpha, beta=p.beta, min_gain_cells=p.min_gain_cells, map=m,
             final_k_max=p.final_k_max, rescan_radius_m=p.rescan_radius_m,
-            min_candidates=p.min_candidates,
+            min_candidates=p.min_candidates, split_fragments=bool(p.split_fragments),
             frontier=FrontierParams(band_m=p.border_band_m, cluster_length_m=p.cluster_length_m,
                                     k_max=p.k_max, min_fragment_m=p.min_fragment_m),
             gain=GainParams(range_m=p.scanner_range_m))
