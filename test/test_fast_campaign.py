@@ -212,3 +212,23 @@ def test_map_in_another_form_is_covered(tmp_path):
         'negate: 1\noccupied_thresh: 0.65\nfree_thresh: 0.196\n')
     res = run_campaign(tmp_path / 'house.yaml', seed=1, progress=None)
     assert res.phase == 'finished' and res.coverage >= 0.99, (res.reason, res.coverage)
+
+
+def test_comb_of_channels_is_covered():
+    """A map nobody here drew: nine parallel 1.9 m channels joined by a 2 m crossing. With
+    the paper's clustering alone one K-means cluster served two border fragments and the
+    campaign ended at 0.971 with the west channel half unseen; every fragment gets a
+    candidate before "nothing left to see" (split_fragments), and the campaign covers it."""
+    import numpy as np
+
+    from cps_msgs_py.grid import GridMap
+    from cps_sim.world import world_from_grid
+
+    d = np.zeros((200, 200), np.int8)
+    d[:5], d[-5:], d[:, :5], d[:, -5:] = 100, 100, 100, 100
+    for k in range(20, 200, 20):
+        d[:, k] = 100
+        d[90:110, k] = 0
+    w = world_from_grid(GridMap(data=d, resolution=0.1), name='comb')
+    res = run_campaign(w, seed=1, progress=None)
+    assert res.phase == 'finished' and res.coverage >= 0.99, (res.coverage, res.reason)
