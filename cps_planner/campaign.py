@@ -108,6 +108,25 @@ def build_params(args, world, out: Path) -> dict:
     return doc
 
 
+def check_team(args, world, params: dict):
+    """Spawn the team as world_node will (its parameters from `params`), before any node
+    starts: raises SimParamError (naming the field) when the start or the children's ring
+    around it has no room."""
+    from cps_planner.fast_campaign import node_parameters
+    from cps_sim.robots import Team
+
+    ns = node_parameters(world, str(Path(args.world).resolve()), int(args.seed),
+                         int(args.children), int(args.max_scans), args.parent_strategy,
+                         args.child_strategy, params)
+    try:
+        Team.from_params(world.grid, ns['world_node'], world.start_xy)
+    except ValueError as e:
+        w = ns['world_node']
+        raise ValueError(f'{args.world}: the team does not fit at its start '
+                         f'({w.start_x:.2f}, {w.start_y:.2f}): {e} (world_node parameters '
+                         'start_x, start_y, child_spacing_m)') from e
+
+
 class Observer:
     """The launcher's own ROS participant: records the campaign and keeps what metrics need."""
 
@@ -268,12 +287,18 @@ def main(argv=None) -> int:
     from cps_sim.world import load_world
 
     t_start = time.monotonic()
-    world = load_world(args.world)
     out = Path(args.out)
+    try:
+        world = load_world(args.world)
+        params = build_params(args, world, out)
+        check_team(args, world, params)
+    except ValueError as e:        # WorldFileError, MapFileError, SimParamError (FieldError)
+        # a world the team cannot start in is not worth four restarts of world_node
+        print(f'cps-campaign: error: {e}', file=sys.stderr, flush=True)
+        return 2
     if out.exists():
         shutil.rmtree(out)
     (out / 'logs').mkdir(parents=True)
-    params = build_params(args, world, out)
     params_file = out / 'params.yaml'
     params_file.write_text(yaml.safe_dump(params, sort_keys=False))
     radius = float(params['/**']['ros__parameters'].get('robot_radius_m', 0.3))

@@ -779,7 +779,12 @@ def run_campaign(world_path_or_world, seed: int = 1, children: int = 2, max_scan
         raise FastCampaignError('world.start_xy', None, 'the world has no start position')
     ns = node_parameters(world, world_file, int(seed), int(children), int(max_scans),
                          parent_strategy, child_strategy, params)
-    engine = _Engine(world, label, ns, progress)
+    from cps_sim.robots import SimParamError
+    try:
+        engine = _Engine(world, label, ns, progress)
+    except SimParamError as e:
+        raise FastCampaignError('world', label, f'the team does not fit at its start: {e}') \
+            from e
     engine.time_s['setup'] += engine.t_start - t0
     engine.t_start = t0
     res = engine.run()
@@ -829,10 +834,15 @@ def main(argv=None) -> int:
     if args.params:
         import yaml
         params = yaml.safe_load(Path(args.params).read_text()) or {}
-    res = run_campaign(args.world, seed=args.seed, children=args.children,
-                       max_scans=args.max_scans, parent_strategy=args.parent_strategy,
-                       child_strategy=args.child_strategy, params=params, out_dir=args.out,
-                       progress=lambda s: print(s, flush=True), report=args.report)
+    try:
+        res = run_campaign(args.world, seed=args.seed, children=args.children,
+                           max_scans=args.max_scans, parent_strategy=args.parent_strategy,
+                           child_strategy=args.child_strategy, params=params,
+                           out_dir=args.out, progress=lambda s: print(s, flush=True),
+                           report=args.report)
+    except ValueError as e:        # FastCampaignError, WorldFileError, MapFileError
+        print(f'fast_campaign: error: {e}', file=sys.stderr, flush=True)
+        return 2
     print(json.dumps(res.metrics(history=False)), flush=True)
     return 0 if res.phase == 'finished' else 1
 

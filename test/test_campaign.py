@@ -71,3 +71,32 @@ def test_killed_mapper_is_restarted_and_no_scan_is_lost(tmp_path):
     assert m['scans'] == 4 and m['scans_on_disk'] == 4
     log = (out / 'logs' / 'mapper_node.log').read_text()
     assert 'resumed with' in log
+
+
+@pytest.mark.parametrize('module', ['cps_planner.campaign', 'cps_planner.fast_campaign'])
+def test_world_the_team_cannot_start_in_is_refused_before_any_node(tmp_path, module):
+    """A 1 m corridor: the children's 2 m ring around the start (at its west end) has room
+    for one child only. Both engines exit 2 at once with an error naming the field and the
+    start; cps-campaign starts no node (before, world_node died four times, then a
+    traceback) and leaves an earlier output folder alone. A missing world file: the same."""
+    from PIL import Image
+
+    img = np.zeros((40, 600), np.uint8)
+    img[15:25, 5:595] = 254
+    Image.fromarray(img).save(tmp_path / 'corridor.pgm')
+    world = tmp_path / 'corridor.yaml'
+    world.write_text('image: corridor.pgm\nresolution: 0.1\norigin: [0.0, 0.0, 0.0]\n'
+                     'negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.196\n')
+    out = tmp_path / 'out'
+    out.mkdir()
+    (out / 'keep.txt').write_text('earlier run')
+    for w, words in ((world, ['the team does not fit at its start', 'spacing_m',
+                              'no free spot for child2']),
+                     (tmp_path / 'missing.yaml', ["'path'", 'missing.yaml', 'cannot read'])):
+        cmd = [sys.executable, '-m', module, '--world', str(w), '--out', str(out)]
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=60, cwd=ROOT)
+        assert r.returncode == 2, (r.stdout[-2000:], r.stderr[-2000:])
+        assert 'Traceback' not in r.stderr, r.stderr[-2000:]
+        for word in words:
+            assert word in r.stderr, r.stderr[-2000:]
+        assert (out / 'keep.txt').exists() and not (out / 'logs').exists()
