@@ -299,10 +299,13 @@ def build_cps_planner(parent_ns, child_ns):
                                 'CpsPlanner runs both halves here')
     if child_ns.robot_radius_m != parent_ns.robot_radius_m or \
             child_ns.free_thresh != parent_ns.free_thresh or \
-            child_ns.occupied_thresh != parent_ns.occupied_thresh:
+            child_ns.occupied_thresh != parent_ns.occupied_thresh or \
+            child_ns.narrow_radius_m != parent_ns.narrow_radius_m or \
+            child_ns.narrow_max_sigma_m != parent_ns.narrow_max_sigma_m:
         raise FastCampaignError('child_planner_node map parameters',
                                 (child_ns.robot_radius_m, child_ns.free_thresh,
-                                 child_ns.occupied_thresh),
+                                 child_ns.occupied_thresh, child_ns.narrow_radius_m,
+                                 child_ns.narrow_max_sigma_m),
                                 'must equal the parent planner\'s: both halves share one map '
                                 'analysis here')
     parent = build_planner(parent_ns, child=False).params
@@ -512,7 +515,9 @@ class _Engine:
             (self.finish if outcome == 'finish' else self.failure)(why)
             return
         if cp.parent.analysis is not None:
-            self.analysis = (self.map_version, cp.parent.analysis)
+            # the configured one, as child_planner_node's get_plan has it (a narrow move
+            # falls back to the narrow clearance there, as here)
+            self.analysis = (self.map_version, self.planner.conf_analysis)
         st = cp.stations_xy
         yaw = np.zeros(len(st))         # station headings as path_to_msg gives them
         if len(st) >= 2:

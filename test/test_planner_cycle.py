@@ -160,3 +160,85 @@ def test_parent_in_a_doorway_gets_out_by_the_last_resort_sight():
     sight0 = sight_map(ana, replace(pl.params.visibility, sight_margin_cells=0))
     for st in (first.from_xy, first.parent_xy):
         assert sight0.line_of_sight(np.repeat(st[None], len(kids), 0), first.children_xy).all()
+
+
+def _room_behind_a_narrow_door():
+    """A 4 m x 3 m room whose 0.7 m door (x 1.5-2.2, in the wall at y 3.0-3.1) the map draws
+    as a scan over cell-edge walls does: a cell narrower on each side (5 cells) and the wall
+    a cell thick on the room side; beyond it 1.6 m of corridor seen up to x = 6 m, unknown
+    further east. Grid 12 m x 6 m at 0.1 m."""
+    from cps_msgs_py.grid import GridMap
+
+    d = np.full((60, 120), -1, np.int8)
+    d[0:31, 0:42] = 100
+    d[1:30, 1:41] = 0
+    d[30, 15:22] = 0
+    d[30, 15] = d[30, 21] = 100
+    d[29, 1:15] = d[29, 22:41] = 100
+    d[31:47, 0:60] = 0
+    d[31:47, 0] = 100
+    d[47, 0:60] = 100
+    return GridMap(data=d, resolution=0.1)
+
+
+def test_narrow_clearance_is_the_last_resort_through_a_door_drawn_narrow():
+    from cps_planner.core.parent import PlanningError
+    from cps_planner.core.paths import PathError
+    from cps_planner.core.planner import PlannerParams
+
+    g = _room_behind_a_narrow_door()
+    parent, kids = (2.0, 1.5), np.array([[1.0, 1.0], [3.0, 1.0]])
+    # 0.3 m needs 7 free cells: the room is all the parent can reach, and it is seen
+    off = CpsPlanner(PlannerParams(narrow_radius_m=0.0)).plan(g, parent, kids)
+    assert off.state == 'done'
+    pl = CpsPlanner(PlannerParams(narrow_radius_m=0.25))
+    cp = pl.plan(g, parent, kids)
+    assert cp.state == 'planned', cp.reason
+    assert cp.target_xy[1] > 3.1 and cp.parent.params.map.robot_radius_m == 0.25
+    assert 'narrow_ms' in cp.stages_ms
+    ref = analyze(g, replace_radius(pl, 0.25))
+    for name, sp in cp.paths.items():
+        assert sp.min_clearance_m >= 0.25 - 1e-9, name
+        i, j = g.world_to_cell(sp.xy[:, 0], sp.xy[:, 1])
+        assert ref.free[j, i].all(), name
+    # as the two planner nodes do it: each its own CpsPlanner, the child half from the
+    # configured analysis and the parent half's ranked candidates
+    pp, ranked = CpsPlanner(PlannerParams(narrow_radius_m=0.25)).plan_parent(g, parent)
+    child_node = CpsPlanner(PlannerParams(narrow_radius_m=0.25))
+    state, _, _, target, _, steps, paths, _ = child_node.plan_team(
+        child_node.analyze(g), pp.parent_xy, kids, ranked)
+    assert state == 'planned' and np.allclose(target, cp.target_xy)
+    assert np.allclose(steps[0].children_xy, cp.steps[0].children_xy)
+    # the get_plan service: the configured clearance first, then the narrow one
+    sp = child_node.safe_path(child_node.analyze(g), parent, cp.target_xy)
+    assert sp.min_clearance_m >= 0.25 - 1e-9
+    with pytest.raises(PathError):
+        CpsPlanner(PlannerParams(narrow_radius_m=0.0)).safe_path(g, parent, cp.target_xy)
+    # only while the parent's pose is known to narrow_max_sigma_m (0.05 m): the narrow
+    # clearance leaves 0.05 m over the 0.2 m footprint
+    cov = np.diag([0.01 ** 2, 0.01 ** 2, 1e-6, 1e-6])
+    assert pl.plan(g, parent, kids, parent_cov=cov).state == 'planned'
+    cov = np.diag([0.08 ** 2, 0.03 ** 2, 1e-6, 1e-6])
+    assert pl.plan(g, parent, kids, parent_cov=cov).state == 'done'
+    # a parent the narrow clearance left in the doorway is stuck with 0.3 m: it is planned
+    # out with the narrow clearance whatever its sigma (stopping there could only fail)
+    d = g.data.copy()
+    d[31:47, 20:60] = 100                    # the corridor east of x = 2 m a wall now:
+    d[31:36, 20:60] = 0                      # a 0.5 m passage at y 3.1-3.6 leads on
+    d[31:47, 60:80] = 0                      # to a hall seen up to x = 8 m
+    tight = g.copy(d)
+    inside = (4.05, 3.35)
+    with pytest.raises(PlanningError, match='stuck'):
+        CpsPlanner(PlannerParams(narrow_radius_m=0.0)).plan(tight, inside, kids)
+    cp = pl.plan(tight, inside, kids, parent_cov=cov)
+    assert cp.state == 'planned', cp.reason
+    fresh = CpsPlanner(PlannerParams(narrow_radius_m=0.25))
+    state, reason = fresh.plan_team(fresh.analyze(tight), inside, kids, cp.stations_xy[-1:],
+                                    parent_cov=cov)[:2]
+    assert state == 'planned', reason
+
+
+def replace_radius(planner, r):
+    from dataclasses import replace
+
+    return replace(planner.params.parent.map, robot_radius_m=r)

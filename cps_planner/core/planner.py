@@ -34,12 +34,21 @@ class PlannerParams:
     paths: PathParams = field(default_factory=PathParams)
     parent_rule: str = 'eq1'
     max_target_tries: int = 5
+    narrow_radius_m: float = 0.0     # the last resort's clearance (0: none), see CpsPlanner
+    narrow_max_sigma_m: float = 0.05  # ... only while the parent's position sigma is this
 
     def __post_init__(self):
         if self.parent_rule not in PARENT_RULES:
             raise PlanningError('parent_rule', self.parent_rule, f'must be one of {PARENT_RULES}')
         if not isinstance(self.max_target_tries, int) or self.max_target_tries < 1:
             raise PlanningError('max_target_tries', self.max_target_tries, 'must be an int >= 1')
+        r = self.narrow_radius_m
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
+                or r < 0:
+            raise PlanningError('narrow_radius_m', r, 'must be a finite number >= 0 m')
+        r = self.narrow_max_sigma_m
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or math.isnan(r) or r < 0:
+            raise PlanningError('narrow_max_sigma_m', r, 'must be a number >= 0 m (inf: any)')
 
 
 @dataclass(frozen=True)
@@ -99,6 +108,41 @@ class CpsPlanner:
         self.subgoal_planner = SubgoalPlanner(self.params.subgoal, self.params.child,
                                               self.params.visibility, self.seed)
         self._relaxed: dict = {}
+        self._narrow: CpsPlanner | None = None
+        self._conf_analysis = None
+        self._narrow_cache = None
+
+    def narrow_allowed(self, parent_cov) -> bool:
+        """The narrow clearance is a last resort only while the parent's position is known
+        well: 0.25 m leaves 0.05 m over the simulated 0.2 m footprint (plus the cell a
+        cell-edge wall is drawn thick), and the robots drive on their estimates. parent_cov:
+        (4, 4) x, y, z, yaw or ROS (6, 6); None counts as an exact pose."""
+        if self.narrow() is None:
+            return False
+        if parent_cov is None:
+            return True
+        c = np.asarray(parent_cov, dtype=float)
+        if c.ndim != 2 or c.shape[0] < 2 or c.shape[1] < 2 or not np.isfinite(c[:2, :2]).all():
+            return False
+        return math.sqrt(max(c[0, 0], c[1, 1], 0.0)) <= self.params.narrow_max_sigma_m
+
+    def narrow(self):
+        """The planner of the last resort: the same, with every robot's clearance
+        `narrow_radius_m` instead of the map's robot radius (None when that is off or not
+        smaller). A 0.3 m clearance over a map whose walls stand a cell thick (a face on a
+        cell edge puts half its returns in the cell in front) needs a door drawn 7 cells
+        wide, 0.9 m of doorway; a team that starts in a room behind a 0.8 m door never
+        leaves it. The narrow planner is asked only when the configured one has nothing to
+        plan, so the campaign is the same until it would have ended."""
+        r, base = self.params.narrow_radius_m, self.params.parent.map.robot_radius_m
+        if not 0.0 < r < base - 1e-9:
+            return None
+        if self._narrow is None:
+            m = replace(self.params.parent.map, robot_radius_m=float(r))
+            self._narrow = CpsPlanner(replace(self.params, narrow_radius_m=0.0,
+                                              parent=replace(self.params.parent, map=m)),
+                                      seed=self.seed)
+        return self._narrow
 
     def _subgoal_planners(self):
         """The subgoal planner, then ones whose children may be less spread in angle, then
@@ -127,15 +171,51 @@ class CpsPlanner:
                                                     self.seed)
             yield self._relaxed[key]
 
-    def plan_parent(self, grid: GridMap, parent_xy, scanned_xy=None
+    def plan_parent(self, grid: GridMap, parent_xy, scanned_xy=None, parent_cov=None
                     ) -> tuple[ParentPlan, np.ndarray]:
         """The parent half: Eq. (1) over the candidates, and the eligible candidates' (K, 2)
         positions ranked best first under the parent rule. scanned_xy: the stations scanned
         so far ((M, 2) m; their candidates are not eligible)."""
-        pp = self.parent_planner.plan(grid, parent_xy, seed=self.seed, scanned_xy=scanned_xy)
+        try:
+            pp = self.parent_planner.plan(grid, parent_xy, seed=self.seed,
+                                          scanned_xy=scanned_xy)
+        except PlanningError as e:
+            # a parent the narrow clearance took where the configured one finds no
+            # traversable cell: plan it out with the narrow clearance
+            # (whatever its sigma now: stuck there, the campaign could only fail)
+            if e.field != 'parent_xy' or 'stuck' not in str(e) or self.narrow() is None:
+                raise
+            self._conf_analysis = self.analyze(grid)
+            try:
+                npp, n_ranked = self.narrow().plan_parent(grid, parent_xy, scanned_xy)
+            except PlanningError:
+                raise e from None
+            npp.stages_ms['narrow'] = npp.stages_ms.get('total', 0.0)
+            return npp, n_ranked
+        self._conf_analysis = pp.analysis
+        ranked = np.zeros((0, 2)) if pp.done else \
+            pp.candidates_xy[candidate_order(pp, self.params.parent_rule)]
+        narrow = self.narrow()
+        if not self.narrow_allowed(parent_cov) or \
+                len(ranked) >= max(self.params.parent.min_candidates, 1):
+            return pp, ranked
+        # few or no candidates: those the narrow clearance adds go after them (the child half
+        # tries every candidate with the configured clearance before the narrow one)
+        try:
+            npp, n_ranked = narrow.plan_parent(grid, parent_xy, scanned_xy)
+        except PlanningError:
+            return pp, ranked
+        if npp.done:
+            return pp, ranked
         if pp.done:
-            return pp, np.zeros((0, 2))
-        return pp, pp.candidates_xy[candidate_order(pp, self.params.parent_rule)]
+            npp.stages_ms['narrow'] = npp.stages_ms.get('total', 0.0)
+            return npp, n_ranked
+        if len(ranked):
+            d = np.hypot(n_ranked[:, None, 0] - ranked[None, :, 0],
+                         n_ranked[:, None, 1] - ranked[None, :, 1]).min(axis=1)
+            n_ranked = n_ranked[d > self.params.parent.rescan_radius_m]
+        pp.stages_ms['narrow'] = npp.stages_ms.get('total', 0.0)
+        return pp, np.vstack([ranked, n_ranked])
 
     def analyze(self, grid: GridMap):
         """The map analysis both halves share (the parent planner's own, cropped)."""
@@ -151,6 +231,55 @@ class CpsPlanner:
         m², rad²), used by the 'error_aware' child strategy (None: an exact pose).
         blocked_lines: sight lines the total station found blocked ((M, 2, 2), station xy
         and child xy, m; `ChildPlanner.set_blocked`). Returns (state, reason, subgoal plan, target_xy, rank, steps, paths, stages_ms)."""
+        error = None
+        try:
+            out = self._plan_team(analysis, parent_xy, children_xy, ranked_xy, child_names,
+                                  parent_cov, blocked_lines)
+        except PlanningError as e:
+            # a robot the narrow clearance took where the configured one finds it stuck
+            # (whatever the sigma now: stuck there, the campaign could only fail)
+            if self.narrow() is None or len(ranked_xy) == 0:
+                raise
+            error, out = e, ('unreachable', str(e), None, None, None, (), {}, {})
+        narrow = self.narrow()
+        if error is None and (
+                out[0] != 'unreachable' or len(ranked_xy) == 0 or narrow is None or
+                analysis.params.robot_radius_m <= narrow.params.parent.map.robot_radius_m or
+                not (self.narrow_allowed(parent_cov) or
+                     self._any_stuck(analysis, parent_xy, children_xy))):
+            return out
+        # the last resort: every robot with the narrow clearance (analysed on the same grid)
+        t0 = time.perf_counter()
+        n_ana = self.narrow_analysis(analysis)
+        res = narrow._plan_team(n_ana, parent_xy, children_xy, ranked_xy, child_names,
+                                parent_cov, blocked_lines)
+        stages = dict(out[7])
+        for k, v in res[7].items():
+            stages[f'narrow_{k}'] = v
+        stages['narrow_ms'] = (time.perf_counter() - t0) * 1e3
+        stages['team_ms'] = stages.get('team_ms', 0.0) + stages['narrow_ms']
+        if res[0] != 'planned':
+            if error is not None:
+                raise error
+            r = narrow.params.parent.map.robot_radius_m
+            return (out[0], f'{out[1]} (and with every robot\'s clearance down to {r:g} m: '
+                    f'{res[1]})', *out[2:7], stages)
+        return (*res[:7], stages)
+
+    @staticmethod
+    def _any_stuck(analysis, parent_xy, children_xy) -> bool:
+        """Whether a robot stands where `analysis` has no traversable cell within its
+        radius + one cell (the narrow clearance took it there)."""
+        xy = np.vstack([np.asarray(parent_xy, float).reshape(1, 2),
+                        np.asarray(children_xy, float).reshape(-1, 2)])
+        if not np.isfinite(xy).all():
+            return False
+        i, j = analysis.grid.world_to_cell(xy[:, 0], xy[:, 1])
+        return any(analysis.nearest_traversable(int(a), int(b)) is None
+                   for a, b in zip(np.atleast_1d(i), np.atleast_1d(j)))
+
+    def _plan_team(self, analysis, parent_xy, children_xy, ranked_xy, child_names=None,
+                   parent_cov=None, blocked_lines=None):
         t0 = time.perf_counter()
         p = self.params
         kids = np.asarray(children_xy, dtype=float).reshape(-1, 2)
@@ -217,13 +346,15 @@ class CpsPlanner:
         """Both halves in one call (what planner_node composes from its two nodes);
         parent_cov and blocked_lines as for `plan_team`, scanned_xy as for `plan_parent`."""
         t0 = time.perf_counter()
-        pp, ranked = self.plan_parent(grid, parent_xy, scanned_xy)
+        pp, ranked = self.plan_parent(grid, parent_xy, scanned_xy, parent_cov)
         stages = {f'parent_{k}': v for k, v in pp.stages_ms.items()}
         if pp.done:
             stages['total_ms'] = (time.perf_counter() - t0) * 1e3
             return CyclePlan('done', pp.reason, pp, None, None, None, (), {}, stages)
+        # the child half starts from the configured analysis, as child_planner_node does,
+        # also when the parent half had to plan with the narrow clearance
         state, reason, sub, target, rank, steps, paths, st = self.plan_team(
-            pp.analysis, pp.parent_xy, children_xy, ranked, child_names, parent_cov,
+            self._conf_analysis, pp.parent_xy, children_xy, ranked, child_names, parent_cov,
             blocked_lines)
         stages.update(st)
         stages['total_ms'] = (time.perf_counter() - t0) * 1e3
@@ -241,4 +372,26 @@ class CpsPlanner:
             # already there: no detour over the roadmap
             return SafePath(xy=np.array([a, b]), length_m=float(np.hypot(*(b - a))),
                             min_clearance_m=float('nan'), direct=True, stages_ms={})
-        return path_planner(ana, self.params.paths).plan(a, b)
+        try:
+            return path_planner(ana, self.params.paths).plan(a, b)
+        except PathError:
+            narrow = self.narrow()
+            if narrow is None or \
+                    ana.params.robot_radius_m <= narrow.params.parent.map.robot_radius_m:
+                raise
+            # a move the narrow planner planned (a door the map draws narrow)
+            return path_planner(self.narrow_analysis(ana), self.params.paths).plan(a, b)
+
+    @property
+    def conf_analysis(self):
+        """The map analysis of the last `plan_parent` with the configured clearance."""
+        return self._conf_analysis
+
+    def narrow_analysis(self, analysis):
+        """`analysis`'s grid analysed with the narrow clearance (cached for the last one)."""
+        from cps_planner.core.maps import analyze
+
+        if self._narrow_cache is None or self._narrow_cache[0] is not analysis:
+            self._narrow_cache = (analysis, analyze(analysis.grid,
+                                                    self.narrow().params.parent.map))
+        return self._narrow_cache[1]

@@ -61,6 +61,11 @@ SHARED = [
     Param('free_thresh', 25, 'cell value <= this is free', (0, 100)),
     Param('occupied_thresh', 65, 'cell value >= this is occupied', (0, 100)),
     Param('robot_radius_m', 0.3, 'clearance every robot needs, m', (0.0, 5.0)),
+    Param('narrow_radius_m', 0.25, 'when nothing is left to plan with robot_radius_m, '
+          'plan with this clearance for every robot (doors the map draws a cell narrower '
+          'on each side; 0: off), m', (0.0, 5.0)),
+    Param('narrow_max_sigma_m', 0.05, 'narrow_radius_m only while the parent\'s position sigma is '
+          'at most this (the margin the narrow clearance leaves), m', (0.0, 100.0)),
 ]
 PARENT = SHARED + [
     Param('parent_strategy', 'paper', 'paper | max_gain | min_travel | nearest_frontier'),
@@ -162,7 +167,10 @@ def build_planner(p, child: bool) -> CpsPlanner:
                                         unknown_blocks_sight=p.unknown_blocks_sight),
             subgoal=SubgoalParams(max_step_m=p.subgoal_step_m),
             max_target_tries=p.max_target_tries)
-    return CpsPlanner(PlannerParams(parent=parent, parent_rule=rule, **kw), seed=p.seed)
+    return CpsPlanner(PlannerParams(parent=parent, parent_rule=rule,
+                                    narrow_radius_m=float(p.narrow_radius_m),
+                                    narrow_max_sigma_m=float(p.narrow_max_sigma_m), **kw),
+                      seed=p.seed)
 
 
 def timing_msg(node, name: str, stages: dict, plan_stamp_ns: int) -> DiagnosticArray:
@@ -280,7 +288,8 @@ class ParentPlannerNode(_MapInput, Node):
         self.planned_map = self.map_stamp_ns
         t0 = time.perf_counter()
         try:
-            pp, ranked = self.core.plan_parent(self.grid, (x, y), self.scanned_xy)
+            pp, ranked = self.core.plan_parent(self.grid, (x, y), self.scanned_xy,
+                                               self.covs.get(self.p.parent_name))
         except PlanningError as e:
             self.get_logger().error(f'parent planning failed: {e}')
             msg = DiagnosticStatus(name='planner', hardware_id=self.get_name(), message='error')
@@ -311,9 +320,12 @@ class ParentPlannerNode(_MapInput, Node):
             self.get_logger().info(f'parent plan: done ({pp.reason}) in {ms:.0f} ms')
             return True, f'done: {pp.reason}'
         t = pp.target
+        r = pp.params.map.robot_radius_m
+        narrow = f', with the narrow clearance {r:g} m' if r < self.p.robot_radius_m else ''
         self.get_logger().info(
             f'parent plan: target ({t.x_m:.2f}, {t.y_m:.2f}) of {len(pp.candidates_xy)} '
-            f'candidates ({int(pp.eligible.sum())} eligible): S {t.new_cells:.0f} cells, '
+            f'candidates ({int(pp.eligible.sum())} eligible{narrow}; {len(ranked)} ranked): '
+            f'S {t.new_cells:.0f} cells, '
             f'L {t.travel_m:.1f} m, clearance {t.clearance_m:.2f} m, G {t.score:.3f} in '
             f'{ms:.0f} ms')
         return True, 'planned'
@@ -461,9 +473,11 @@ class ChildPlannerNode(_MapInput, Node):
         self.publish_status('planned', '', plan_ns, map_ns, steps=len(steps),
                             subgoal_retrieval=sub.used_subgoals, target=target, rank=rank)
         ang = np.degrees(cp.min_angle_rad) if np.isfinite(cp.min_angle_rad) else float('nan')
+        narrow = f' with the narrow clearance {self.p.narrow_radius_m:g} m' \
+            if 'narrow_team_ms' in stages else ''
         self.get_logger().info(
             f'child plan: {len(steps)} step(s) to ({target[0]:.2f}, {target[1]:.2f}) (rank '
-            f'{rank}){" via subgoals" if sub.used_subgoals else ""}; first step children '
+            f'{rank}){" via subgoals" if sub.used_subgoals else ""}{narrow}; first step children '
             f'{np.round(steps[0].children_xy, 2).tolist()}, angle {ang:.0f} deg, in '
             f'{stages["analysis_and_team_ms"]:.0f} ms')
 
