@@ -96,6 +96,21 @@ def straight_corridor() -> GridMap:
     return _grid(d, (2.0, 2.0))
 
 
+def offices(door_m: float) -> GridMap:
+    """A map nobody here drew: a 1.5 m corridor between two rows of three 4 m x 5 m rooms,
+    each room with one door of `door_m` in the corridor wall; walls 0.1 m, on the 0.1 m
+    cells; the team starts in the south-west room."""
+    d = np.zeros((117, 121), np.int8)                   # 12.1 m x 11.7 m
+    d[:, ::40] = 100                                    # outer and partition walls
+    d[50, :] = d[66, :] = 100                           # the corridor's walls, y 5.0 / 6.6
+    d[51:66, 1:120] = 0                                 # the corridor
+    n = int(round(door_m / 0.1))
+    for x0 in (15, 55, 95):
+        d[50, x0:x0 + n] = d[66, x0:x0 + n] = 0          # a door into each room
+    d[0, :] = d[-1, :] = 100
+    return GridMap(data=d, resolution=0.1)
+
+
 def reveal(truth: GridMap, xy, range_m: float = 20.0, known: GridMap | None = None) -> GridMap:
     """A partly revealed copy of `truth`: the cells a 2D scanner at `xy` (metres) sees within
     `range_m` carry their true value, the rest are -1. Seen = cells whose centre is within

@@ -100,3 +100,29 @@ def test_world_the_team_cannot_start_in_is_refused_before_any_node(tmp_path, mod
         for word in words:
             assert word in r.stderr, r.stderr[-2000:]
         assert (out / 'keep.txt').exists() and not (out / 'logs').exists()
+
+
+def test_team_leaves_a_room_behind_a_07m_door_over_dds(tmp_path):
+    """Six rooms behind 0.7 m doors, the team in the south-west one: the map draws each door
+    5 cells wide, where 0.3 m of clearance needs 7. Over DDS the two planner halves and
+    get_plan fall back to the narrow clearance (0.25 m) on their own, and the fourth scan
+    is taken in another room."""
+    from cps_sim.map_io import write_map_server
+
+    from planning_maps import offices
+
+    write_map_server(offices(0.7), tmp_path / 'offices.yaml')
+    out = tmp_path / 'out'
+    cmd = [sys.executable, '-m', 'cps_planner.campaign', '--world',
+           str(tmp_path / 'offices.yaml'), '--out', str(out), '--seed', '1',
+           '--max-scans', '4', '--timeout-s', '300']
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=ROOT)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    m = json.loads((out / 'metrics.json').read_text())
+    assert m['scans'] == 4 and m['phase'] == 'finished'
+    assert all(v == 0 for v in m['exit_codes'].values()), m['exit_codes']
+    first = m['stations'][0]
+    assert first[1] < 4.0 and first[2] < 5.0                  # started in the SW room
+    assert any(y > 6.6 or x > 4.0 for _, x, y in m['stations']), m['stations']
+    log = (out / 'logs' / 'planner_node.log').read_text()
+    assert 'with the narrow clearance 0.25 m' in log

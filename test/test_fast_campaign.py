@@ -9,7 +9,7 @@ from cps_planner.fast_campaign import (FastCampaignError, main, run_campaign, Sc
                                        TIMING_KEYS)
 from cps_sim.world import load_world
 
-from planning_maps import SMALL_WORLD  # noqa: E402  (the test yard, shared)
+from planning_maps import offices, SMALL_WORLD  # noqa: E402  (shared test worlds)
 METRIC_KEYS = ('scans', 'coverage', 'parent_travel_m', 'child_travel_m', 'subgoal_retrievals',
                'final_parent_error_m', 'error_pct_of_travel', 'predicted_sigma_m',
                'plan_ms_p50', 'plan_ms_p95', 'wall_s', 'seed', 'world')
@@ -234,25 +234,6 @@ def test_comb_of_channels_is_covered():
     assert res.phase == 'finished' and res.coverage >= 0.99, (res.coverage, res.reason)
 
 
-def _offices(door_m: float):
-    """A map nobody here drew: a 1.5 m corridor between two rows of three 4 m x 5 m rooms,
-    each room with one door of `door_m` in the corridor wall; walls 0.1 m, on the 0.1 m
-    cells; the team starts in the south-west room."""
-    import numpy as np
-
-    from cps_msgs_py.grid import GridMap
-
-    d = np.zeros((117, 121), np.int8)                   # 12.1 m x 11.7 m
-    d[:, ::40] = 100                                    # outer and partition walls
-    d[50, :] = d[66, :] = 100                           # the corridor's walls, y 5.0 / 6.6
-    d[51:66, 1:120] = 0                                 # the corridor
-    n = int(round(door_m / 0.1))
-    for x0 in (15, 55, 95):
-        d[50, x0:x0 + n] = d[66, x0:x0 + n] = 0          # a door into each room
-    d[0, :] = d[-1, :] = 100
-    return GridMap(data=d, resolution=0.1)
-
-
 def test_rooms_behind_07m_doors_are_entered():
     """Six rooms whose 0.7 m doors a 0.3 m robot fits through with a cell to spare (7 free
     cells on the 0.1 m grid; the coverage counts them reachable). The walls' faces lie on
@@ -263,7 +244,7 @@ def test_rooms_behind_07m_doors_are_entered():
     nothing is left to plan with 0.3 m (`narrow_radius_m`), takes the team through."""
     from cps_sim.world import world_from_grid
 
-    w = world_from_grid(_offices(0.7), name='offices', start_xy=(2.05, 2.55))
+    w = world_from_grid(offices(0.7), name='offices', start_xy=(2.05, 2.55))
     res = run_campaign(w, seed=1, progress=None)
     assert res.phase == 'finished' and res.coverage >= 0.99, (res.coverage, res.reason)
     rooms = {(int(x // 4.0), int(y > 6.6)) for _, x, y in res.stations if not 5.0 < y < 6.6}
