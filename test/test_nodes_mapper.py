@@ -183,8 +183,10 @@ def test_scan_waits_for_the_drivers_of_earlier_goals(mapper):
     c.wait_message('/mapper/status', 30, pred=lambda s: _scans(s) == scans + 1)
     log = m.log_text()
     assert log.index('child3 arrived (goal 9000000000)') < log.index(f'scan {scans + 1} merged')
-    g = from_msg(c.messages('/map')[-1])
-    assert (g.value_at(np.linspace(9.0, 12.0, 7), np.full(7, 10.0)) == 0).all()
+    # the merged map goes out on /map after the status (DDS may deliver it later): wait for
+    # the one with the goal's traversed cells free
+    on_path = (np.linspace(9.0, 12.0, 7), np.full(7, 10.0))
+    c.wait_message('/map', 30, pred=lambda msg: (from_msg(msg).value_at(*on_path) == 0).all())
     # a goal whose driver never reports: the scan goes in after driver_wait_s (6 s here)
     path_pub.publish(path_to_msg(xy, 'map', stamp=10_000_000_000))
     wait_for(lambda: 'child3: goal 10000000000 commanded' in m.log_text(), 15, 'goal seen')
