@@ -1,4 +1,6 @@
 """Hardware-side nodes as real processes over real DDS: world, total station, laser scanner."""
+import time
+
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
@@ -111,11 +113,20 @@ def test_emulators_reject_bad_truth_and_keep_working(hardware):
     bad.header.frame_id = 'map'
     bad.pose.position.x = float('nan')
     bad.pose.orientation.w = 1.0
-    pub.publish(bad)
     ts, laser = nodes.procs[1], nodes.procs[2]
     from ros_util import wait_for
-    wait_for(lambda: 'true pose of parent rejected' in ts.log_text()
-             and 'true pose of parent rejected' in laser.log_text(), 15, 'NaN truth logged')
+    # The world republishes the parent's truth every status period and a POSE reader keeps one
+    # sample: a node busy (a scan) when the NaN arrives may find the world's next pose in its
+    # queue instead, so the NaN is sent again until both nodes have taken and rejected it.
+    last = [0.0]
+
+    def rejected():
+        if time.monotonic() - last[0] > 0.5:
+            pub.publish(bad)
+            last[0] = time.monotonic()
+        return ('true pose of parent rejected' in ts.log_text()
+                and 'true pose of parent rejected' in laser.log_text())
+    wait_for(rejected, 15, 'NaN truth logged')
     assert ts.alive() and laser.alive()
     assert c.call(Trigger, '/parent/laser/trigger').success
 
