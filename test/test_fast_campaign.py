@@ -253,3 +253,28 @@ def test_rooms_behind_07m_doors_are_entered():
     res = run_campaign(w, seed=1, progress=None, max_scans=6,
                        params={'parent_planner_node': off, 'child_planner_node': off})
     assert res.coverage < 0.5 and res.scans < 6, (res.coverage, res.scans)
+
+
+def test_rotated_map_is_covered(tmp_path):
+    """A map_server map whose origin has a yaw (0.5 rad) and a far-off position: the world
+    stands at an angle in `map`, so its walls cross the mapper's axis-aligned cells instead
+    of lying on their edges. The campaign covers it, and every scan station lies in a cell
+    that is free in the rotated truth."""
+    from pathlib import Path
+
+    import numpy as np
+
+    src = Path(__file__).resolve().parents[2] / 'shared' / 'maps' / 'small_house.pgm'
+    if not src.is_file():
+        pytest.skip(f'{src} not present')
+    (tmp_path / 'house.yaml').write_text(
+        f'image: {src}\nmode: trinary\nresolution: 0.1\norigin: [-37.3, 12.7, 0.5]\n'
+        'negate: 0\noccupied_thresh: 0.65\nfree_thresh: 0.25\n')
+    w = load_world(tmp_path / 'house.yaml')
+    assert w.grid.origin_yaw == pytest.approx(0.5)
+    res = run_campaign(w, seed=1, progress=None)
+    assert res.phase == 'finished' and res.coverage >= 0.99, (res.coverage, res.reason)
+    xy = np.array([(x, y) for _, x, y in res.stations])
+    assert (w.grid.value_at(xy[:, 0], xy[:, 1]) == 0).all(), res.stations
+    # the stations are spread over the house, not bunched in its first room
+    assert np.ptp(xy, axis=0).min() > 5.0, res.stations
