@@ -210,8 +210,9 @@ obstacles:
 
 def check_child_plan(analysis, plan, vis, min_sep_m: float = 1.0, min_line_angle_rad=None):
     """Every child target is an AND cell, seen exactly from both stations, within the total
-    station's range of both, at least `min_sep_m` apart (and, when given, spread by at least
-    `min_line_angle_rad` seen from the target station). Shared by the child-planning tests."""
+    station's range of both, at least `min_sep_m` apart (and, when given, with a pair of them
+    spread by at least `min_line_angle_rad` seen from both stations; with two children, that
+    pair). Shared by the child-planning tests."""
     import math
 
     from cps_planner.core.visibility import sight_map
@@ -230,4 +231,5 @@ def check_child_plan(analysis, plan, vis, min_sep_m: float = 1.0, min_line_angle
     dd = np.hypot(*(tg[:, None] - tg[None]).transpose(2, 0, 1))
     assert (dd[np.triu_indices(n, 1)] >= min_sep_m - 1e-9).all()
     if min_line_angle_rad is not None:
-        assert math.degrees(plan.min_line_angle_rad) >= math.degrees(min_line_angle_rad) - 1e-6
+        assert math.degrees(plan.spread_line_angle_rad) >= \
+            math.degrees(min_line_angle_rad) - 1e-6

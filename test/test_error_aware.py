@@ -118,3 +118,21 @@ def test_placement_cost_is_inf_for_collinear_children():
 def test_bad_params_name_the_field(kwargs, name):
     with pytest.raises(PlanningError, match=name):
         ChildParams(strategy='error_aware', **kwargs)
+
+
+@pytest.mark.parametrize('params', [EA, EQ2], ids=['error_aware', 'eq2'])
+def test_four_children_in_a_corridor_need_one_spread_pair(params):
+    """In a 2 m corridor no four cells are pairwise 20 deg apart seen from both stations 8 m
+    apart (willow's corridors stopped a team of four after 11 scans at coverage 0.29). The
+    resection needs one such pair; the third and fourth child add their ranges from wherever
+    they stand in the AND region."""
+    a = analyze(pm.straight_corridor())
+    p, t = np.array([8.0, 2.0]), np.array([16.0, 2.0])
+    kids = [(2.0, 2.0), (2.5, 1.5), (3.0, 2.5), (3.5, 1.6)]   # beyond 12 m of T: all move
+    plan = plan_children(a, p, t, kids, params, VIS)
+    _check_valid(a, plan, params=params)
+    assert math.degrees(plan.spread_line_angle_rad) >= 20.0 - 1e-6
+    assert math.degrees(plan.min_line_angle_rad) < 20.0     # not every pair: the relaxation
+    two = plan_children(a, p, t, kids[:2], params, VIS)
+    _check_valid(a, two, params=params)                        # a pair alone: both spread
+    assert math.degrees(two.min_line_angle_rad) >= 20.0 - 1e-6

@@ -165,6 +165,22 @@ class ChildPlan:
         a = self.angles_rad[np.triu_indices(n, 1)]
         return float(np.minimum(a, np.pi - a).min())
 
+    @property
+    def spread_line_angle_rad(self) -> float:
+        """The resection's spread: over the pairs of children, the largest of the smaller of
+        their two line-of-sight angles (modulo pi) seen from the target and the current
+        station. A valid plan has it >= min_line_angle_rad; with two children it is the
+        pair's."""
+        n = self.targets_xy.shape[0]
+        if n < 2 or not self.valid:
+            return float('nan')
+        iu = np.triu_indices(n, 1)
+        lines = []
+        for station in (self.target_xy, self.parent_xy):
+            a = angles_between(self.targets_xy, np.asarray(station, float))[iu]
+            lines.append(np.minimum(a, np.pi - a))
+        return float(np.minimum(*lines).max())
+
 
 # -- Eq. (2) ---------------------------------------------------------------------------------
 def child_terms(clearance_m, dist_m, params: ChildParams) -> np.ndarray:
@@ -361,15 +377,26 @@ class _Search:
         return score, 1.0
 
     def _line_ok(self, xy, placed_xy) -> np.ndarray:
-        """(K,) bool: from T, the line of sight to `xy` is at least min_line_angle_rad
-        (modulo pi) from every placed child's; a resection needs children spread in angle."""
+        """(K,) bool: adding `xy` to the placed children leaves a pair of them whose lines of
+        sight are at least min_line_angle_rad apart (modulo pi) seen from T and from P; a
+        resection needs children spread in angle. With one placed child that is `xy` spread
+        from it; when the placed ones hold such a pair already, any `xy` (a third or fourth
+        child adds ranges and directions in any direction, and the corridors of an office
+        seldom hold N children spread pairwise)."""
         if len(placed_xy) == 0 or self.params.min_line_angle_rad <= 0:
             return np.ones(xy.shape[0], dtype=bool)
         q = np.asarray(placed_xy).reshape(-1, 2)
-        ok = np.ones(xy.shape[0], dtype=bool)
+        if q.shape[0] >= 2 and self._spread(q, q).any():
+            return np.ones(xy.shape[0], dtype=bool)
+        return self._spread(xy, q).any(axis=1)
+
+    def _spread(self, a, b) -> np.ndarray:
+        """(len(a), len(b)) bool: lines of sight to a[i] and b[j] at least min_line_angle_rad
+        apart (modulo pi), seen from T and from P."""
+        ok = np.ones((a.shape[0], b.shape[0]), dtype=bool)
         for bearing in (self._bearing, self._bearing_p):
-            gap = bearing_gap(bearing(xy)[:, None], bearing(q)[None, :])
-            ok &= (np.minimum(gap, np.pi - gap) >= self.params.min_line_angle_rad).all(axis=1)
+            gap = bearing_gap(bearing(a)[:, None], bearing(b)[None, :])
+            ok &= np.minimum(gap, np.pi - gap) >= self.params.min_line_angle_rad
         return ok
 
     def _clear_of(self, xy, placed_xy) -> np.ndarray:
@@ -601,17 +628,21 @@ class _Search:
         return self._finish(targets, fixed, np.zeros((0, 2)))
 
     def _finish(self, targets, fixed, samples):
-        for where, station in (('target', self.t), ('current', self.p)):
-            ang = angles_between(targets, station)[np.triu_indices(self.n, 1)]
-            if np.minimum(ang, np.pi - ang).min() < self.params.min_line_angle_rad - 1e-9:
-                return self._invalid(f'children too close in angle seen from the {where} '
-                                     f'station ({np.degrees(np.minimum(ang, np.pi - ang).min()):.1f}'
-                                     ' deg < min_line_angle_rad)', targets, ~fixed, samples)
+        iu = np.triu_indices(self.n, 1)
+        lines = []
+        for station in (self.t, self.p):
+            ang = angles_between(targets, station)[iu]
+            lines.append(np.minimum(ang, np.pi - ang))
+        spread = np.minimum(*lines)          # per pair: the smaller of its two line angles
+        if spread.max() < self.params.min_line_angle_rad - 1e-9:
+            return self._invalid('children too close in angle: no two of them are '
+                                 f'min_line_angle_rad apart seen from both stations (best '
+                                 f'pair {np.degrees(spread.max()):.1f} deg)', targets, ~fixed,
+                                 samples)
         d = np.hypot(targets[:, 0] - self.t[0], targets[:, 1] - self.t[1])
         term = self._terms(targets, self._clearance_at(targets))
         bear = self._bearing(targets)
         m = pair_scores(term, bear, term, bear, self.params)
-        iu = np.triu_indices(self.n, 1)
         return ChildPlan(targets_xy=targets, moved=~fixed, valid=True, reason='',
                          score=float(m[iu].mean()), angles_rad=angles_between(targets, self.t),
                          dist_m=d, and_region=self.region, samples_xy=samples,
