@@ -123,7 +123,7 @@ child_planner_node:
     child_strategy: 'error_aware'  # error_aware | eq2 | random | angle_only | distance_only (eq2: the paper's Eq. 2)
     alpha_c: .nan  # Eq. 2 angle weight (NaN: from child_strategy)
     beta_c: .nan  # Eq. 2 distance weight (NaN: from child_strategy)
-    min_line_angle_deg: .nan  # least angle between two children seen from the current and the target station, degrees (NaN: from child_strategy, 5 for random, else 20)
+    min_line_angle_deg: .nan  # least angle between the lines of sight to two children seen from the current and the target station (with more than two children, one such pair), degrees (NaN: from child_strategy, 5 for random, else 20)
     d_target_m: 3.0  # Eq. 2 target distance D_t, m [0.0, 1000.0]
     theta_target_deg: 90.0  # Eq. 2 target angle theta_t, degrees [0.0, 180.0]
     min_separation_m: 1.0  # least distance between two children, m [0.0, 100.0]

@@ -96,9 +96,10 @@ CHILD = SHARED + [
           "distance_only (eq2: the paper's Eq. 2)"),
     Param('alpha_c', float('nan'), 'Eq. 2 angle weight (NaN: from child_strategy)'),
     Param('beta_c', float('nan'), 'Eq. 2 distance weight (NaN: from child_strategy)'),
-    Param('min_line_angle_deg', float('nan'), 'least angle between two children seen from '
-          'the current and the target station, degrees (NaN: from child_strategy, 5 for '
-          'random, else 20)'),
+    Param('min_line_angle_deg', float('nan'), 'least angle between the lines of sight to two '
+          'children seen from the current and the target station (with more than two '
+          'children, one such pair), degrees (NaN: from child_strategy, 5 for random, '
+          'else 20)'),
     Param('d_target_m', 3.0, 'Eq. 2 target distance D_t, m', (0.0, 1000.0)),
     Param('theta_target_deg', 90.0, 'Eq. 2 target angle theta_t, degrees', (0.0, 180.0)),
     Param('min_separation_m', 1.0, 'least distance between two children, m', (0.0, 100.0)),
