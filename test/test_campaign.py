@@ -126,3 +126,21 @@ def test_team_leaves_a_room_behind_a_07m_door_over_dds(tmp_path):
     assert any(y > 6.6 or x > 4.0 for _, x, y in m['stations']), m['stations']
     log = (out / 'logs' / 'planner_node.log').read_text()
     assert 'with the narrow clearance 0.25 m' in log
+
+
+def test_team_of_four_children_over_dds(tmp_path):
+    """`--children 4`, as CPS-VIII flew: the world spawns four children, the total station
+    measures them, the localizer places them and the planners place them (one pair spread in
+    angle, the others anywhere in the AND region)."""
+    r, out = _campaign(tmp_path, '--max-scans', '3', '--children', '4')
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    m = json.loads((out / 'metrics.json').read_text())
+    assert m['scans'] == 3 and m['phase'] == 'finished'
+    assert len(m['child_travel_m']) == 4 and sum(v > 0.5 for v in m['child_travel_m']) >= 2
+    assert 0.0 <= m['final_parent_error_m'] < 0.05
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import get_typestore, Stores
+    with AnyReader([out / 'campaign.mcap'],
+                   default_typestore=get_typestore(Stores.ROS2_JAZZY)) as reader:
+        topics = {c.topic for c in reader.connections}
+    assert {f'/child{k}/pose' for k in range(1, 5)} <= topics, sorted(topics)
