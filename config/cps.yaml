@@ -16,7 +16,7 @@ world_node:
     start_x: .nan  # parent start x in m (NaN: the world file start)
     start_y: .nan  # parent start y in m (NaN: the world file start)
     start_yaw: 0.0  # parent start heading in rad [-3.141592653589793, 3.141592653589793]
-    child_spacing_m: 2.0  # children start on a ring of this radius around the parent [1.4, 20.0]
+    child_spacing_m: 2.0  # children start on a ring of this radius around the parent, where it sees them (in a narrow place on other rings, 1.4 m up to twice this) [1.4, 20.0]
     robot_radius_m: 0.2  # physical footprint radius in m (the planners keep 0.3 m: one cell of margin for walls the map places a cell off) [0.05, 2.0]
     speed_mps: 1.0  # driving speed in m/s [0.01, 10.0]
     yaw_rate_radps: 1.0  # turning rate in rad/s [0.01, 10.0]

@@ -147,6 +147,10 @@ class DriverStatus:
                 'travel_m': f'{self.travel_m:.3f}'}
 
 
+SPAWN_RING_FACTORS = (1.0, 1.25, 1.5, 2.0, 0.75)   # Team.spawn: rings tried, x spacing_m
+SPAWN_MIN_RING_M = 1.4   # ... but none below this (the total station measures from 1.3 m)
+
+
 class Robot:
     """One robot's truth and driver. Poses in `map` (m, rad)."""
 
@@ -371,8 +375,11 @@ class Team:
               flying: bool = False, flight_height_m: float = 3.0,
               robot_collisions: bool = True, child_names=None) -> 'Team':
         """Parent at `start_xy`; children on a ring of `spacing_m` around it (left, right,
-        behind, ...) at the first free spots clear of each other. Raises SimParamError when the
-        start or the ring has no room."""
+        behind, ...) at the first free spots clear of each other that the parent sees; in a
+        narrow place, on other rings (`SPAWN_RING_FACTORS`, none below `SPAWN_MIN_RING_M`)
+        where it sees them; a spot on the
+        first ring that it does not see only when none is left. Raises SimParamError when
+        the start or the ring has no room."""
         if int(n_children) != n_children or n_children < 2:
             raise SimParamError('n_children', n_children, 'must be an integer >= 2')
         if child_names is None:
@@ -390,9 +397,26 @@ class Team:
             raise SimParamError('start_xy', (sx, sy), 'the parent does not fit there')
         rel = np.deg2rad([90, -90, 180, 135, -135, 45, -45, 0, 157.5, -157.5, 112.5, -112.5,
                           67.5, -67.5, 22.5, -22.5])
-        ang = start_yaw + rel
-        ring = np.stack([sx + spacing_m * np.cos(ang), sy + spacing_m * np.sin(ang)], axis=1)
+        radii = [spacing_m * f for f in SPAWN_RING_FACTORS
+                 if f == 1.0 or spacing_m * f >= SPAWN_MIN_RING_M]
+        ang = np.tile(start_yaw + rel, len(radii))
+        dist = np.repeat(np.asarray(radii), len(rel))
+        ring = np.stack([sx + dist * np.cos(ang), sy + dist * np.sin(ang)], axis=1)
         ok = _clearance_at(grid, clear, ring) >= radius_m
+        # spots the parent sees come first (a child across a wall could not be measured, and
+        # the first epoch locates the children): the straight line at least half a cell from
+        # every obstacle, sampled every half cell. Then, in a narrow place, the parent's line
+        # of sight on the wider rings; a spot it does not see only when none is left
+        step = 0.5 * grid.resolution
+        ns = max(2, int(math.ceil(dist.max() / step)) + 1)
+        s_ = np.linspace(0.0, 1.0, ns)
+        seg = np.array([sx, sy])[None, None, :] + \
+            s_[None, :, None] * (ring - np.array([sx, sy]))[:, None, :]
+        seen = (_clearance_at(grid, clear, seg.reshape(-1, 2)).reshape(len(ring), ns)
+                >= step).all(axis=1)
+        first = np.arange(len(ring)) < len(rel)
+        order = np.concatenate([np.flatnonzero(ok & seen), np.flatnonzero(ok & ~seen & first)])
+        ring, ok = ring[order], ok[order]
         placed = [np.array([sx, sy])]
         robots = [parent]
         for k in range(int(n_children)):

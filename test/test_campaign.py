@@ -75,14 +75,15 @@ def test_killed_mapper_is_restarted_and_no_scan_is_lost(tmp_path):
 
 @pytest.mark.parametrize('module', ['cps_planner.campaign', 'cps_planner.fast_campaign'])
 def test_world_the_team_cannot_start_in_is_refused_before_any_node(tmp_path, module):
-    """A 1 m corridor: the children's 2 m ring around the start (at its west end) has room
-    for one child only. Both engines exit 2 at once with an error naming the field and the
+    """A 1 m corridor 2.5 m long: the children's rings around the start (at its west end)
+    have room for one child only (1.5 m east; 2 m and beyond are in or at the east wall).
+    Both engines exit 2 at once with an error naming the field and the
     start; cps-campaign starts no node (before, world_node died four times, then a
     traceback) and leaves an earlier output folder alone. A missing world file: the same."""
     from PIL import Image
 
     img = np.zeros((40, 600), np.uint8)
-    img[15:25, 5:595] = 254
+    img[15:25, 5:30] = 254
     Image.fromarray(img).save(tmp_path / 'corridor.pgm')
     world = tmp_path / 'corridor.yaml'
     world.write_text('image: corridor.pgm\nresolution: 0.1\norigin: [0.0, 0.0, 0.0]\n'

@@ -167,6 +167,33 @@ def test_spawn_places_children_apart_and_free():
         Team.spawn(g, (0.05, 10.0))
 
 
+def _sees(g, a, b) -> bool:
+    s = np.linspace(0.0, 1.0, 200)[:, None]
+    pts = np.asarray(a, float) + s * (np.asarray(b, float) - np.asarray(a, float))
+    return bool((g.value_at(pts[:, 0], pts[:, 1]) == 0).all())
+
+
+def test_spawn_puts_children_where_the_parent_sees_them():
+    """Two parallel 1.6 m corridors behind a 0.2 m wall (as in an office or a maze): the
+    parent's left on the 2 m ring lies in the other corridor, where the total station could
+    not measure the child (a campaign failed at once: 'a child was never located'). The
+    spots it sees come first; in a corridor with no room beside it, a wider ring."""
+    d = np.full((60, 100), 100, np.int8)
+    d[10:26, 10:90] = 0                               # corridor A: y 1.0-2.6
+    d[28:44, 10:90] = 0                               # corridor B: y 2.8-4.4
+    g = GridMap(data=d, resolution=0.1)
+    t = Team.spawn(g, (5.0, 1.8), n_children=2, start_yaw=0.0, spacing_m=2.0)
+    for c in t.children:
+        assert 1.0 < c.y < 2.6 and _sees(g, (5.0, 1.8), (c.x, c.y)), (c.x, c.y)
+    assert abs(t.children[0].x - 5.0) == pytest.approx(2.0)
+    # a dead end: the corridor holds one spot 2 m away; the second child goes farther out
+    # (2.5 m is too close to the first; 3 m)
+    t = Team.spawn(g, (1.8, 1.8), n_children=2, start_yaw=0.0, spacing_m=2.0)
+    r = sorted(np.hypot(c.x - 1.8, c.y - 1.8) for c in t.children)
+    assert r[0] == pytest.approx(2.0) and r[1] == pytest.approx(3.0)
+    assert all(_sees(g, (1.8, 1.8), (c.x, c.y)) for c in t.children)
+
+
 def test_bad_inputs_name_the_field():
     t = team(room_grid(), [(2.0, 2.0, 0.0)] + FAR_CHILDREN)
     with pytest.raises(SimParamError, match='path_xy'):

@@ -32,8 +32,9 @@ PARAMS = [
     Param('start_x', float('nan'), 'parent start x in m (NaN: the world file start)'),
     Param('start_y', float('nan'), 'parent start y in m (NaN: the world file start)'),
     Param('start_yaw', 0.0, 'parent start heading in rad', (-math.pi, math.pi)),
-    Param('child_spacing_m', 2.0, 'children start on a ring of this radius around the parent',
-          (1.4, 20.0)),
+    Param('child_spacing_m', 2.0, 'children start on a ring of this radius around the '
+          'parent, where it sees them (in a narrow place on other rings, 1.4 m up to twice '
+          'this)', (1.4, 20.0)),
     Param('robot_radius_m', 0.2, 'physical footprint radius in m (the planners keep 0.3 m: '
           'one cell of margin for walls the map places a cell off)',
           (0.05, 2.0)),
