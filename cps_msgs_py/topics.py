@@ -117,8 +117,10 @@ TOPICS: dict[str, Topic] = {t.name: t for t in (
     _T('/map', 'nav_msgs/msg/OccupancyGrid', 'MAP', 'map (map_frame)', 'mapper_node',
        '2D occupancy grid from all scans so far (-1 unknown, 0 free, 100 occupied)'),
     _T('/mapper/scan_poses', 'geometry_msgs/msg/PoseArray', 'MAP', 'map (map_frame)',
-       'mapper_node', 'the laser pose (estimate at scan time) of every merged scan, in order; '
-       'the parent planner does not choose a target again where a scan was taken'),
+       'mapper_node', 'the laser pose (estimate at scan time) of every merged scan, in order, '
+       'stamped with the map they go with; the parent planner does not choose a target again '
+       'where a scan was taken, and plans a newer `/map` only once they have caught up with '
+       'it (stamp 0: not tied to a map)'),
     _T('/mapper/model', 'sensor_msgs/msg/PointCloud2', 'MAP', 'map (map_frame)', 'mapper_node',
        'downsampled merged 3D model for viewers'),
     _T('/mapper/status', 'diagnostic_msgs/msg/DiagnosticStatus', 'STATUS', '-', 'mapper_node',

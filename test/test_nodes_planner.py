@@ -2,6 +2,7 @@
 target and child targets that agree with the core's answer; bad input is rejected by name."""
 import math
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -68,12 +69,14 @@ def planner(tmp_path_factory):
             nodes.stop_all(check=True)
 
 
-def _pose_array(xys, frame='map'):
+def _pose_array(xys, frame='map', stamp_ns=0):
     """A PoseArray of the points `xys` (x, y) in `frame`."""
     from geometry_msgs.msg import Pose, PoseArray
+    from cps_msgs_py.pose import ns_to_stamp
 
     msg = PoseArray()
     msg.header.frame_id = frame
+    msg.header.stamp = ns_to_stamp(stamp_ns)
     for x, y in xys:
         q = Pose()
         q.position.x, q.position.y, q.orientation.w = float(x), float(y), 1.0
@@ -190,6 +193,32 @@ def test_scanned_stations_are_not_chosen_again(planner):
     again = pose_from_msg(c.wait_message('/planner/parent_target', 30, count=n + 1))
     assert (again.x_m, again.y_m) == pytest.approx((tgt.x_m, tgt.y_m), abs=1e-6)
     assert proc.alive()
+
+
+def test_a_map_newer_than_its_scan_poses_waits_for_them(planner):
+    """The mapper sends /mapper/scan_poses and /map for each merged scan, stamped alike, and
+    DDS may deliver the map first: a plan on it then knew one station fewer and could pick
+    the station just scanned again (a maze campaign over DDS did, the in-process engine did
+    not). Poses stamped before the map make the planner wait; those of the map release it."""
+    nodes, c, proc, grid, world, *_ = planner
+    from geometry_msgs.msg import PoseArray
+    first = pose_from_msg(c.wait_message('/planner/parent_target', 10))
+    pub = c.publisher('/mapper/scan_poses', PoseArray, qos.MAP)
+    c.wait_subscribers(pub)
+    scanned = [world.start_xy, (first.x_m, first.y_m)]
+    pub.publish(_pose_array(scanned[:1], stamp_ns=MAP_STAMP - 1))
+    wait_for(lambda: 'scan poses: 1 station(s)' in proc.log_text(), 15, 'older poses taken')
+    n = len(c.messages('/planner/parent_target'))
+    res = c.call(Trigger, '/planner/replan')
+    assert res.success and 'waiting for them' in res.message, res.message
+    assert 'parent plan deferred' in proc.log_text()
+    time.sleep(1.0)
+    assert len(c.messages('/planner/parent_target')) == n     # nothing planned meanwhile
+    pub.publish(_pose_array(scanned, stamp_ns=MAP_STAMP))
+    tgt = pose_from_msg(c.wait_message('/planner/parent_target', 30, count=n + 1))
+    assert math.hypot(tgt.x_m - first.x_m, tgt.y_m - first.y_m) > 0.5
+    pub.publish(_pose_array([]))          # stamp 0: not tied to a map (the other tests)
+    wait_for(lambda: 'scan poses: 0 station(s)' in proc.log_text(), 15, 'poses cleared')
 
 
 def test_blocked_sight_lines_move_the_children(planner):

@@ -241,6 +241,11 @@ class ParentPlannerNode(_MapInput, Node):
         self.core = build_planner(p, child=False)
         self._init_inputs([p.parent_name])
         self.scanned_xy = np.zeros((0, 2))        # stations scanned so far (mapper)
+        # the stamp of the map those stations go with (None: no /mapper/scan_poses yet, or
+        # stamped 0; a mapper without them is planned for without). A map newer than them waits for them:
+        # the mapper sends both for each map, and DDS may deliver the map first
+        self.scan_poses_stamp_ns = None
+        self.waiting_poses = False
         self.create_subscription(PoseArray, '/mapper/scan_poses', self._on_scan_poses, qos.MAP)
         self.target_pub = self.create_publisher(PoseStamped, '/planner/parent_target', qos.PLAN)
         self.ranked_pub = self.create_publisher(Path, '/planner/ranked_targets', qos.PLAN)
@@ -265,18 +270,43 @@ class ParentPlannerNode(_MapInput, Node):
                                     f'{xy[k].tolist()} must be finite')
             return
         self.scanned_xy = xy.reshape(-1, 2)
+        stamp = stamp_to_ns(msg.header.stamp)
+        self.scan_poses_stamp_ns = stamp or None    # stamp 0: not tied to a map, never waited
         self.get_logger().info(f'scan poses: {len(self.scanned_xy)} station(s) scanned, not '
                                f'chosen again within {self.p.rescan_radius_m} m')
+        if self.waiting_poses and not self.poses_behind():
+            self.waiting_poses = False
+            if self.grid is not None and self.p.parent_name in self.poses:
+                self.plan()
+
+    def poses_behind(self) -> bool:
+        """Whether the map is newer than the scan stations known (a plan on it could pick
+        the station just scanned again)."""
+        return (self.scan_poses_stamp_ns is not None and self.map_stamp_ns is not None
+                and self.scan_poses_stamp_ns < self.map_stamp_ns)
+
+    def _wait_poses(self) -> str:
+        self.waiting_poses = True
+        why = (f'map {self.map_stamp_ns} is newer than the scan poses '
+               f'({self.scan_poses_stamp_ns}): waiting for them')
+        self.get_logger().info(f'parent plan deferred: {why}')
+        return why
 
     def on_inputs(self, why):
-        if why == 'map' and self.grid is not None and self.p.parent_name in self.poses:
-            self.plan()
-        elif why == 'pose' and self.planned_map is None and self.grid is not None:
-            self.plan()
+        if self.grid is None or (why == 'pose' and self.planned_map is not None) or \
+                self.p.parent_name not in self.poses:
+            return
+        if self.poses_behind():
+            self._wait_poses()
+            return
+        self.plan()
 
     def on_replan(self, req, res):
         if self.grid is None or self.p.parent_name not in self.poses:
             res.success, res.message = False, 'no map or no parent pose yet'
+            return res
+        if self.poses_behind():             # planned as soon as they arrive
+            res.success, res.message = True, self._wait_poses()
             return res
         ok, msg = self.plan()
         res.success, res.message = ok, msg
