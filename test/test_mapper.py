@@ -230,6 +230,78 @@ def test_hit_depth_keeps_faces_on_cell_edges_off_the_free_cells(room):
     # shadow and back hide the rest)
 
 
+# a staircase wall (a diagonal drawn in cells, as a grid map draws one) and three one-cell
+# posts, every face on an edge of the grid that test_corner_* uses (origin 0.03)
+STAIR = [(3.03 + 0.1 * k, 6.03 - 0.1 * k, 0.0, 0.2, 0.1, WALL_H) for k in range(12)]
+POSTS = [(5.53, 3.53, 0.0, 0.1, 0.1, WALL_H), (8.03, 7.03, 0.0, 0.1, 0.1, WALL_H),
+         (9.03, 3.03, 0.0, 0.1, 0.1, WALL_H)]
+
+
+@pytest.fixture(scope='module')
+def stair_room():
+    return _scene(STAIR + POSTS)
+
+
+def _solid_cells(p, boxes):
+    """(h, w) bool: cells (of the grid with faces on its edges) inside one of `boxes`."""
+    cx = p.origin_x + (np.arange(p.width) + 0.5) * p.resolution
+    cy = p.origin_y + (np.arange(p.height) + 0.5) * p.resolution
+    X, Y = np.meshgrid(cx, cy)
+    solid = np.zeros(X.shape, bool)
+    for b in boxes:
+        solid |= (X > b[0]) & (X < b[0] + b[3]) & (Y > b[1]) & (Y < b[1] + b[4])
+    return solid
+
+
+@pytest.mark.parametrize('noise_m, most', [(0.0, 0.25), (0.005, 0.7)])
+def test_see_through_frees_drops_returns_pushed_past_a_corner(stair_room, noise_m, most):
+    # hit_depth_m pushes each return 2 cm on along its ray; a ray grazing a face near a
+    # convex corner (a step of the staircase, a post) leaves the solid cell through its
+    # other face and marks the free cell beyond it. see_through_frees drops a scan's
+    # returns in a cell whose centre the same scan saw through (a cell in the shadow of the
+    # corner it cannot judge, so some stay)
+    poses = [(4.6, 3.3, LASER_H, 0.0), (8.7, 5.6, LASER_H, 0.0), (3.0, 7.4, LASER_H, 0.0)]
+    scans = [scan(stair_room, q[0], q[1], q[3], n_az=1800, n_el=48, noise_m=noise_m, seed=k)
+             for k, q in enumerate(poses)]
+    grids = {}
+    for see in (False, True):
+        p = params(origin_x=0.03, origin_y=0.03, hit_depth_m=0.02, see_through_frees=see)
+        m = Mapper(p)
+        for q, sc in zip(poses, scans):
+            m.add_scan(sc, q, 0)
+        grids[see] = m.grid().data
+    solid = _solid_cells(p, _room_boxes()[1:] + STAIR + POSTS)
+    eight = np.ones((3, 3), bool)
+    near = ~solid & ndimage.binary_dilation(solid, eight)    # free cells touching a solid one
+    faces = solid & ndimage.binary_dilation(~solid, eight)
+    false = {k: int((g[near] == 100).sum()) for k, g in grids.items()}
+    seen = {k: int((g[faces] == 100).sum()) for k, g in grids.items()}
+    assert false[False] >= 8, false                          # the artifact is there to remove
+    assert false[True] <= most * false[False], false
+    # every face stays, and nothing inside a solid cell is called free
+    assert seen[True] == seen[False] > 300, seen
+    assert not (grids[True][solid] == 0).any()
+
+
+def test_see_through_frees_loses_a_wall_seen_from_a_scan_placed_off(room):
+    # the documented cost: a scan registered 3 cm away from a wall sees the wall's face in
+    # the free cell in front of it, behind that cell's centre, and drops those returns
+    pose = (6.0, 5.0, LASER_H, 0.0)
+    sc = scan(room, pose[0], pose[1], pose[3], n_az=1800, n_el=48)
+    off = (pose[0] - 0.03, pose[1], LASER_H, 0.0)           # map pose 3 cm west of the truth
+    rows = slice(55, 75)                    # y 5.53 .. 7.53 (the pillar shadows below)
+    grids = {}
+    for see in (False, True):
+        m = Mapper(params(origin_x=0.03, origin_y=0.03, hit_depth_m=0.02, see_through_frees=see))
+        m.add_scan(sc, off, 0)
+        grids[see] = m.grid().data
+    # the east wall's face (x = 10.03, the edge of columns 99 | 100) appears at 10.00, in
+    # column 99 (9.93 .. 10.03) behind its centre
+    assert (grids[False][rows, 99] == 100).all()              # drawn there, a cell thick
+    assert (grids[True][rows, 99] == 0).all()                 # dropped: seen free
+    assert not (grids[True][rows, 100] == 100).any()          # and the wall not drawn
+
+
 def test_points_outside_grid_dropped_and_counted(room_scan):
     pose, pts = room_scan
     p = params(origin_x=1.0, origin_y=0.55, width=50, height=61, voxel_z_max_m=2.0)

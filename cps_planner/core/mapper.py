@@ -40,7 +40,14 @@ hits) unless the same scan hit it; the band test assumes the laser below `z_max_
 (`grid()`): a cell is occupied when `hit_points >= min_hits` and - with `clear_occupied` -
 `hit_scans >= free_scans` (a majority vote of the scans that observed it, ties occupied;
 without it occupied stays occupied); else free when `free_scans >= 1`; else unknown.
-Occupied wins within a scan.
+Occupied wins within a scan, except with `see_through_frees`: a scan's returns in a cell
+whose centre the same scan saw free are dropped. With `hit_depth_m` those are mostly grazing
+rays pushed out of a solid cell through its other face, past a convex corner; without it,
+returns that range noise put in front of a face on a cell edge. It assumes scans placed to
+well under a cell: a scan placed a few cm off sees its wall's face inside the free cell in
+front of it, behind that cell's centre, and loses those returns, so a wall that only such
+scans saw keeps an unknown gap (measured: nav2_warehouse, real noise, 60 scans instead of 26,
+its planner scanning the gaps). For accurate localization and for measuring, off by default.
 
 Traversed space (`add_traversed`, when `traversed_radius_m` > 0): a path a robot drove to its
 end (map frame, as commanded) marks the cells within `traversed_radius_m` of it that were not
@@ -117,6 +124,7 @@ class MapperParams:
     fsync: bool = False              # fsync each scan file and sidecar before add_scan returns
     traversed_radius_m: float = 0.0  # cells this close to a driven path stay free (0: off)
     hit_depth_m: float = 0.0         # an in-band return marks the cell this far behind it
+    see_through_frees: bool = False  # a scan's returns in a cell it saw through are dropped
 
     def __post_init__(self):
         for name in ('origin_x', 'origin_y', 'voxel_z_min_m', 'voxel_z_max_m', 'z_min_m',
@@ -851,19 +859,35 @@ class Mapper:
             np.add.at(self._sum[k], ids, fr[k])
         t4 = time.perf_counter()
         # in-band hits per cell, over the bounding window of the hit cells
-        hit_win = None
+        fwin = self._free_window(x, y, z, pose)
+        t5 = time.perf_counter()
         if ci.shape[0]:
             i0, i1 = int(ci.min()), int(ci.max()) + 1
             j0, j1 = int(cj.min()), int(cj.max()) + 1
             flat = (cj - j0) * (i1 - i0)
             flat += ci - i0
             cnt = np.bincount(flat, minlength=(j1 - j0) * (i1 - i0)).reshape(j1 - j0, i1 - i0)
-            self._hit_points[j0:j1, i0:i1] += cnt.astype(np.int32)
             hit = cnt > 0
+            if fwin is not None:
+                fi0, fi1, fj0, fj1, free = fwin
+                a0, a1 = max(i0, fi0), min(i1, fi1)
+                b0, b1 = max(j0, fj0), min(j1, fj1)
+                if a1 > a0 and b1 > b0:
+                    hs = (slice(b0 - j0, b1 - j0), slice(a0 - i0, a1 - i0))
+                    fs = (slice(b0 - fj0, b1 - fj0), slice(a0 - fi0, a1 - fi0))
+                    if p.see_through_frees:
+                        # the scan saw through the cell's centre: its returns there are a
+                        # grazing ray pushed past a corner or range noise, not material
+                        sub = cnt[hs]
+                        sub[free[fs]] = 0
+                        hit = cnt > 0
+                    else:
+                        free[fs] &= ~hit[hs]           # occupied wins within a scan
+            self._hit_points[j0:j1, i0:i1] += cnt.astype(np.int32)
             self._hit_scans[j0:j1, i0:i1] += hit
-            hit_win = (i0, i1, j0, j1, hit)
-        t5 = time.perf_counter()
-        self._free_update(x, y, z, pose, hit_win)
+        if fwin is not None:
+            fi0, fi1, fj0, fj1, free = fwin
+            self._free_scans[fj0:fj1, fi0:fi1] += free
         t6 = time.perf_counter()
         self._n_points += n
         self._n_nan += n_nan
@@ -871,7 +895,7 @@ class Mapper:
         self._last_stamp = stamp
         times = StageTimesMs(validate_ms=validate_ms, write_ms=write_ms,
                              transform_ms=(t3 - t2) * 1e3, voxel_ms=(t4 - t3) * 1e3,
-                             occupied_ms=(t5 - t4) * 1e3, free_ms=(t6 - t5) * 1e3,
+                             occupied_ms=(t6 - t5) * 1e3, free_ms=(t5 - t4) * 1e3,
                              total_ms=(t6 - t0) * 1e3)
         rec = ScanRecord(scan_id=sid, seq=self._seq, pose=pose, stamp_ns=stamp, n_points=n,
                          n_nan_dropped=n_nan, n_outside_dropped=n - n_in, n_new_voxels=n_new,
@@ -881,11 +905,12 @@ class Mapper:
         self._seq += 1
         return rec
 
-    def _free_update(self, x, y, z, pose, hit_win):
-        """Polar free-range profile of the scan -> free votes for the cells inside it."""
+    def _free_window(self, x, y, z, pose):
+        """Polar free-range profile of the scan -> (i0, i1, j0, j1, free): the cells of that
+        window whose centres the scan saw free (None when it saw nothing)."""
         p = self.params
         if x.shape[0] == 0:
-            return
+            return None
         tx, ty, tz, yaw = pose
         f32 = np.float32
         nb = p.n_azimuth_bins
@@ -915,7 +940,7 @@ class Mapper:
         prof2 = np.minimum(prof_max, prof_min)             # squared free range per bin
         rmax = min(math.sqrt(float(prof2.max())), p.free_max_range_m)
         if rmax <= 0:
-            return
+            return None
         np.minimum(prof2, f32(rmax * rmax), out=prof2)
         prof2_ext = prof2[np.arange(2 * nb + 1) % nb]
         res = p.resolution
@@ -924,7 +949,7 @@ class Mapper:
         j0 = max(0, int(math.floor((ty - rmax - p.origin_y) / res)))
         j1 = min(p.height, int(math.ceil((ty + rmax - p.origin_y) / res)) + 1)
         if i1 <= i0 or j1 <= j0:
-            return
+            return None
         dx = (self._cx[i0:i1] - tx).astype(np.float32)
         dy = (self._cy[j0:j1] - ty).astype(np.float32)
         d2 = dx[None, :] ** 2 + dy[:, None] ** 2
@@ -934,14 +959,7 @@ class Mapper:
         ac += f32(nb)
         np.clip(ac, 0, 2 * nb, out=ac)
         free = d2 <= prof2_ext.take(ac.astype(np.int32))
-        if hit_win is not None:
-            hi0, hi1, hj0, hj1, hit = hit_win
-            a0, a1 = max(i0, hi0), min(i1, hi1)
-            b0, b1 = max(j0, hj0), min(j1, hj1)
-            if a1 > a0 and b1 > b0:
-                free[b0 - j0:b1 - j0, a0 - i0:a1 - i0] &= \
-                    ~hit[b0 - hj0:b1 - hj0, a0 - hi0:a1 - hi0]
-        self._free_scans[j0:j1, i0:i1] += free
+        return i0, i1, j0, j1, free
 
 
 def _drop_nan(x, y, z, inten):
