@@ -86,6 +86,7 @@ mapper_node:
     free_max_range_m: 30.0  # cells farther from the scanner are not freed, m [0.1, 1000.0]
     traversed_radius_m: 0.4  # cells this close to a path a robot drove to its end stay free, unless occupied when it drove (0: off), m [0.0, 10.0]
     hit_depth_m: 0.0  # an in-band return marks the cell this far behind it along its ray (a wall face on a cell boundary marks the wall cell), m [0.0, 1.0]
+    see_through_frees: false  # a scan's in-band returns in a cell whose centre the same scan saw through are dropped (grazing rays pushed past a convex corner, range noise); for near-exact localization: a scan placed cm off loses its wall there; off: occupied wins within a scan
     driver_wait_s: 5.0  # wall seconds a scan waits for the drivers to report the goals commanded before it (their traversed paths go in first) [0.0, 600.0]
     out_dir: ''  # folder for scans/, model.ply and map.yaml (empty: memory only)
     model_max_points: 200000  # points in the /mapper/model preview [0, 10000000]

@@ -358,7 +358,7 @@ class _Engine:
             z_min_m=m.z_min_m, z_max_m=m.z_max_m, min_hits=m.min_hits,
             clear_occupied=m.clear_occupied, n_azimuth_bins=m.n_azimuth_bins,
             free_max_range_m=m.free_max_range_m, traversed_radius_m=m.traversed_radius_m,
-            hit_depth_m=m.hit_depth_m))
+            hit_depth_m=m.hit_depth_m, see_through_frees=m.see_through_frees))
         self.planner = build_cps_planner(ns['parent_planner_node'], ns['child_planner_node'])
         # coverage as cps-campaign counts it: cells reachable with the shared robot_radius_m
         # (0.3 m unless set for every node), not the simulated footprint

@@ -67,6 +67,10 @@ PARAMS = [
           'stay free, unless occupied when it drove (0: off), m', (0.0, 10.0)),
     Param('hit_depth_m', 0.0, 'an in-band return marks the cell this far behind it along '
           'its ray (a wall face on a cell boundary marks the wall cell), m', (0.0, 1.0)),
+    Param('see_through_frees', False, "a scan's in-band returns in a cell whose centre the "
+          'same scan saw through are dropped (grazing rays pushed past a convex corner, range '
+          'noise); for near-exact localization: a scan placed cm off loses its wall there; '
+          'off: occupied wins within a scan'),
     Param('driver_wait_s', 5.0, 'wall seconds a scan waits for the drivers to report the '
           'goals commanded before it (their traversed paths go in first)', (0.0, 600.0)),
     Param('out_dir', '', 'folder for scans/, model.ply and map.yaml (empty: memory only)'),
@@ -85,7 +89,8 @@ class MapperNode(Node):
                           n_azimuth_bins=p.n_azimuth_bins,
                           free_max_range_m=p.free_max_range_m,
                           traversed_radius_m=p.traversed_radius_m,
-                          hit_depth_m=p.hit_depth_m, out_dir=p.out_dir or None)
+                          hit_depth_m=p.hit_depth_m, see_through_frees=p.see_through_frees,
+                          out_dir=p.out_dir or None)
         self.out = Path(p.out_dir) if p.out_dir else None
         resumed = self.out is not None and any((self.out / 'scans').glob('scan_*.json'))
         self.core = Mapper.load(self.out, mp) if resumed else Mapper(mp)
