@@ -10,10 +10,12 @@ and a 0.35 m one does not (outside the 0.35 m reachable area and its one-cell ri
 
 With `--noise-scale` the total station keeps the product's noise model scaled by each given
 factor instead (1: the configured 2 mm + 2 ppm and 1 arcsec; 0.1: ten times better; `exact`:
-the figures above), to see how accurate an instrument a map needs.
+the figures above), to see how accurate an instrument a map needs. `--see-through on` runs
+with the mapper's `see_through_frees` (drops returns that the push carried past a corner).
 
 Run: .venv/bin/python bench/exact_localization.py [--world YAML] [--seed 1]
-     [--hit-depth 0,0.02] [--noise-scale exact,0.1,1] [--max-scans 250]
+     [--hit-depth 0,0.02] [--noise-scale exact,0.1,1] [--see-through off,on]
+     [--max-scans 250]
 The last line is a JSON list, one object per run.
 """
 from __future__ import annotations
@@ -75,26 +77,32 @@ def main(argv=None):
     ap.add_argument('--hit-depth', default='0,0.02', help='mapper hit_depth_m values, m')
     ap.add_argument('--noise-scale', default='exact',
                     help='comma list: exact, or factors on the configured total station noise')
+    ap.add_argument('--see-through', default='off',
+                    help="comma list of off/on: the mapper's see_through_frees")
     ap.add_argument('--max-scans', type=int, default=250)
     a = ap.parse_args(argv)
+    modes = [m.strip() for m in a.see_through.split(',') if m.strip()]
+    if not modes or any(m not in ('off', 'on') for m in modes):
+        raise SystemExit(f'--see-through: {a.see_through!r} must be a list of off/on')
     world = load_world(a.world)
     out = []
-    runs = [(ns, float(hd)) for ns in a.noise_scale.split(',') if ns.strip()
-            for hd in a.hit_depth.split(',') if hd.strip()]
-    for ns, hd in runs:
-        params = {'mapper_node': {'hit_depth_m': hd},
+    runs = [(ns, float(hd), st) for ns in a.noise_scale.split(',') if ns.strip()
+            for hd in a.hit_depth.split(',') if hd.strip() for st in modes]
+    for ns, hd, st in runs:
+        params = {'mapper_node': {'hit_depth_m': hd, 'see_through_frees': st == 'on'},
                   'total_station_node': total_station_noise(ns)}
         r = run_campaign(world, seed=a.seed, max_scans=a.max_scans, params=params,
                          progress=None)
         row = {'world': Path(a.world).stem, 'seed': a.seed, 'noise_scale': ns.strip(),
-               'hit_depth_m': hd, 'phase': r.phase, 'scans': r.scans,
+               'hit_depth_m': hd, 'see_through_frees': st == 'on', 'phase': r.phase,
+               'scans': r.scans,
                'coverage': round(r.coverage, 4),
                'final_parent_error_mm': round(r.final_parent_error_m * 1e3, 2),
                'predicted_sigma_mm': round(r.predicted_sigma_m * 1e3, 2),
                'wall_s': round(r.wall_s, 1), 'reason': r.reason[:160]}
         row.update(breakdown(world, r.grid))
         out.append(row)
-        print(f"noise {ns.strip()}, hit_depth {hd:.3f} m: {r.phase}, {r.scans} scans, coverage "
+        print(f"noise {ns.strip()}, hit_depth {hd:.3f} m, see-through {st}: {r.phase}, {r.scans} scans, coverage "
               f"{r.coverage:.3f}, final error {row['final_parent_error_mm']:.2f} mm (sigma "
               f"{row['predicted_sigma_mm']:.1f} mm); unobserved "
               f"{row['unobserved_cells']} of {row['reachable_cells']} reachable cells, "
