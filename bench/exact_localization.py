@@ -103,7 +103,8 @@ def main(argv=None):
         row.update(breakdown(world, r.grid))
         out.append(row)
         print(f"noise {ns.strip()}, hit_depth {hd:.3f} m, see-through {st}: {r.phase}, "
-              f"{r.scans} scans, coverage {r.coverage:.3f}, final error {row['final_parent_error_mm']:.2f} mm (sigma "
+              f"{r.scans} scans, coverage {r.coverage:.3f}, final error "
+              f"{row['final_parent_error_mm']:.2f} mm (sigma "
               f"{row['predicted_sigma_mm']:.1f} mm); unobserved "
               f"{row['unobserved_cells']} of {row['reachable_cells']} reachable cells, "
               f"{row['unobserved_behind_narrow']} behind passages < 0.35 m; coverage "
