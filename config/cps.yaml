@@ -131,6 +131,7 @@ child_planner_node:
     ts_min_range_m: 1.3  # total station shortest distance, m [0.0, 100.0]
     ts_max_range_m: 30.0  # total station working distance used for planning, m [1.0, 3000.0]
     ts_range_margin_m: 0.2  # children are planned this far inside the working distance, for arrival and pose errors, m [0.0, 100.0]
+    ts_range_margin_last_m: 0.1  # when nothing is reachable otherwise, the last resort plans the children this far beyond the shortest distance (a parent in a small room near its door; not below ts_range_margin_m: off), m [0.0, 100.0]
     unknown_blocks_sight: true  # unknown cells block robot-to-robot sight
     subgoal_step_m: 3.0  # extra subgoal stations every this many m of path [0.1, 100.0]
     max_target_tries: 5  # candidates tried when one is unreachable with CPS [1, 100]

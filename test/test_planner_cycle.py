@@ -162,6 +162,52 @@ def test_parent_in_a_doorway_gets_out_by_the_last_resort_sight():
         assert sight0.line_of_sight(np.repeat(st[None], len(kids), 0), first.children_xy).all()
 
 
+
+def test_parent_in_a_small_room_gets_out_with_the_children_closer():
+    """A recorded state (willow_office over DDS with exact poses, the last of 266 scans; the
+    map's 9 m x 13 m around the parent): the parent stands in a small cluttered room 2.5 m
+    from the gap it came in by. No cell that both it and a station on the way out see lies
+    1.5 m (1.3 m + the 0.2 m margin) from both, whatever the spread and the sight margin, and
+    the campaign ended there at coverage 0.981. The last resort lets the children stand
+    from 1.4 m (`ts_range_margin_last_m` 0.1) and gets it out."""
+    from types import SimpleNamespace
+
+    from cps_msgs_py.grid import GridMap
+    from cps_planner.core.planner import PlannerParams
+    from cps_planner.core.visibility import VisibilityParams
+    from cps_planner.nodes.planners import build_planner, CHILD
+
+    rec = np.load(Path(__file__).parent / 'data' / 'willow_small_room.npz')
+    g = GridMap(data=rec['data'].astype(np.int8), resolution=0.1,
+                origin_x=float(rec['origin'][0]), origin_y=float(rec['origin'][1]))
+    p, kids, target = rec['parent'], rec['children'], rec['target']
+    vis = VisibilityParams(min_range_m=1.5, max_range_m=29.8)
+    off = CpsPlanner(PlannerParams(visibility=vis))
+    state, reason, *_ = off.plan_team(off.analyze(g), p, kids, target[None])
+    assert state == 'unreachable' and 'has an AND region' in reason, reason
+    assert 'from the stations' not in reason
+    # the child planner node's defaults: 1.3 m + 0.2 m, and 1.3 m + 0.1 m as the last resort
+    ns = SimpleNamespace(**{q.name: q.default for q in CHILD})
+    pl = build_planner(ns, child=True)
+    assert pl.params.visibility.min_range_m == pytest.approx(1.5)
+    assert pl.params.close_min_range_m == pytest.approx(1.4)
+    state, reason, sub, tgt, rank, steps, paths, _ = pl.plan_team(pl.analyze(g), p, kids,
+                                                                  target[None])
+    assert state == 'planned', reason
+    assert np.allclose(steps[-1].parent_xy, target) and paths
+    for st in steps:
+        for station in (st.from_xy, st.parent_xy):
+            d = np.hypot(*(st.children_xy - station).T)
+            assert (d >= 1.4 - 1e-6).all(), (st, d)
+    first = steps[0]
+    d = np.hypot(*(np.r_[first.children_xy - first.from_xy,
+                         first.children_xy - first.parent_xy]).T)
+    assert d.min() < 1.5                       # the closer children were what it needed
+    # with the last resort off (margin_last >= margin) the node's planner has none
+    ns.ts_range_margin_last_m = 0.2
+    assert build_planner(ns, child=True).params.close_min_range_m == 0.0
+
+
 def _room_behind_a_narrow_door():
     """A 4 m x 3 m room whose 0.7 m door (x 1.5-2.2, in the wall at y 3.0-3.1) the map draws
     as a scan over cell-edge walls does: a cell narrower on each side (5 cells) and the wall

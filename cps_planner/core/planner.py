@@ -36,6 +36,8 @@ class PlannerParams:
     max_target_tries: int = 5
     narrow_radius_m: float = 0.0     # the last resort's clearance (0: none), see CpsPlanner
     narrow_max_sigma_m: float = 0.05  # ... only while the parent's position sigma is this
+    close_min_range_m: float = 0.0   # the last resort's least child-station distance (m;
+    #                                  0 or >= visibility.min_range_m: none), see _subgoal_planners
 
     def __post_init__(self):
         if self.parent_rule not in PARENT_RULES:
@@ -49,6 +51,10 @@ class PlannerParams:
         r = self.narrow_max_sigma_m
         if not isinstance(r, (int, float)) or isinstance(r, bool) or math.isnan(r) or r < 0:
             raise PlanningError('narrow_max_sigma_m', r, 'must be a number >= 0 m (inf: any)')
+        r = self.close_min_range_m
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
+                or r < 0:
+            raise PlanningError('close_min_range_m', r, 'must be a finite number >= 0 m')
 
 
 @dataclass(frozen=True)
@@ -150,7 +156,12 @@ class CpsPlanner:
         the sight margin: a parent in a doorway sees the corridor through a gap that the
         margin narrows, often to nothing, and without it the campaign ends there. The total
         station's measurement then checks the real line of sight (a missing one is
-        retried)."""
+        retried). Last, with `close_min_range_m`, the children may stand closer to the
+        stations (first with the configured spread and sight margin, then with both
+        relaxed): a parent in a small room, a few metres from the door it came in by, has
+        no cell outside the configured distance of both stations that both see, so no step
+        out (willow_office over DDS with exact poses ended so at coverage 0.981). The
+        measurement checks the total station's real minimum range."""
         yield self.subgoal_planner
         base = self.params.child.min_line_angle_rad
         child = self.params.child
@@ -163,13 +174,23 @@ class CpsPlanner:
                                                         self.params.visibility, self.seed)
                 child = self._relaxed[key].child_planner.params
                 yield self._relaxed[key]
-        if self.params.visibility.sight_margin_cells > 0:
+        vis = self.params.visibility
+        if vis.sight_margin_cells > 0:
             key = ('sight', 0)
             if key not in self._relaxed:
-                vis = replace(self.params.visibility, sight_margin_cells=0)
-                self._relaxed[key] = SubgoalPlanner(self.params.subgoal, child, vis,
-                                                    self.seed)
+                self._relaxed[key] = SubgoalPlanner(
+                    self.params.subgoal, child, replace(vis, sight_margin_cells=0), self.seed)
             yield self._relaxed[key]
+        close = self.params.close_min_range_m
+        if 0.0 < close < vis.min_range_m - 1e-9:
+            near = replace(vis, min_range_m=float(close))
+            tiers = [(('close', 0), self.params.child, near)]
+            if child is not self.params.child or vis.sight_margin_cells > 0:
+                tiers.append((('close', 1), child, replace(near, sight_margin_cells=0)))
+            for key, ch, v in tiers:
+                if key not in self._relaxed:
+                    self._relaxed[key] = SubgoalPlanner(self.params.subgoal, ch, v, self.seed)
+                yield self._relaxed[key]
 
     def plan_parent(self, grid: GridMap, parent_xy, scanned_xy=None, parent_cov=None
                     ) -> tuple[ParentPlan, np.ndarray]:
@@ -302,7 +323,8 @@ class CpsPlanner:
                     break
                 ang = math.degrees(planner.child_planner.params.min_line_angle_rad)
                 margin = planner.child_planner.visibility.sight_margin_cells
-                reasons.append(((ang, margin),
+                near = planner.child_planner.visibility.min_range_m
+                reasons.append(((ang, margin, near),
                                 f'candidate {rank} at ({target[0]:.2f}, {target[1]:.2f}) '
                                 f'(children >= {ang:.0f} deg apart): {sub.reason}'))
             if chosen is not None:
@@ -314,11 +336,13 @@ class CpsPlanner:
             first = [r for r in reasons if r[0] == reasons[0][0]] if reasons else []
             why = '; '.join(r[1] for r in first) or 'no eligible candidate'
             if len(reasons) > len(first):
-                (ang, margin), base = reasons[-1][0], reasons[0][0][1]
+                (ang, margin, near), (_, base, base_near) = reasons[-1][0], reasons[0][0]
                 why += (f' (and the same {len(first)} candidate(s) with the children down to '
                         f'{ang:.0f} deg apart' + (f' and sight lines passing walls closer '
                                                   f'than {base} cell(s)' if margin < base
-                                                  else '') + ': none reachable)')
+                                                  else '')
+                        + (f' and the children down to {near:g} m from the stations'
+                           if near < base_near else '') + ': none reachable)')
             return 'unreachable', why, sub, None, None, (), {}, stages
         rank, target = chosen
         t1 = time.perf_counter()

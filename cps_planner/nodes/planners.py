@@ -108,6 +108,9 @@ CHILD = SHARED + [
           (1.0, 3000.0)),
     Param('ts_range_margin_m', 0.2, 'children are planned this far inside the working '
           'distance, for arrival and pose errors, m', (0.0, 100.0)),
+    Param('ts_range_margin_last_m', 0.1, 'when nothing is reachable otherwise, the last '
+          'resort plans the children this far beyond the shortest distance (a parent in a '
+          'small room near its door; not below ts_range_margin_m: off), m', (0.0, 100.0)),
     Param('unknown_blocks_sight', True, 'unknown cells block robot-to-robot sight'),
     Param('subgoal_step_m', 3.0, 'extra subgoal stations every this many m of path',
           (0.1, 100.0)),
@@ -167,7 +170,9 @@ def build_planner(p, child: bool) -> CpsPlanner:
                                         max_range_m=p.ts_max_range_m - p.ts_range_margin_m,
                                         unknown_blocks_sight=p.unknown_blocks_sight),
             subgoal=SubgoalParams(max_step_m=p.subgoal_step_m),
-            max_target_tries=p.max_target_tries)
+            max_target_tries=p.max_target_tries,
+            close_min_range_m=(p.ts_min_range_m + p.ts_range_margin_last_m
+                               if p.ts_range_margin_last_m < p.ts_range_margin_m else 0.0))
     return CpsPlanner(PlannerParams(parent=parent, parent_rule=rule,
                                     narrow_radius_m=float(p.narrow_radius_m),
                                     narrow_max_sigma_m=float(p.narrow_max_sigma_m), **kw),
