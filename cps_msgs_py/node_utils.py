@@ -116,22 +116,133 @@ TEARDOWN_TIMEOUT_S = 8.0
 TEARDOWN_HUNG = 'middleware teardown hung'   # the log line's marker (tests look for it)
 
 
+class _NativeTimers:
+    """libc one-shot timers whose expiry runs a libc function in a thread of its own
+    (POSIX `timer_create` with SIGEV_THREAD): they fire while the interpreter is blocked
+    inside a C call that keeps the GIL, where no Python thread or signal handler can run.
+    That is how Fast DDS hangs in `destroy_node` (seen in CI: the localizer's main thread in
+    `Node.destroy_when_not_in_use` for 10 s, the 8 s Python timer of the guard never woke).
+    Linux (glibc) only; `available()` says whether it loaded."""
+
+    SIGEV_THREAD = 2
+    CLOCK_MONOTONIC = 1
+
+    def __init__(self):
+        import ctypes
+        import ctypes.util
+
+        self.ct = ctypes
+        self.timers = []
+        self.keep = []                      # the strings a timer's function reads
+        self.libc = None
+        for name in (None, ctypes.util.find_library('c'), ctypes.util.find_library('rt')):
+            try:
+                lib = ctypes.CDLL(name, use_errno=True)
+                lib.timer_create, lib.timer_settime, lib.timer_delete  # noqa: B018
+            except (OSError, AttributeError):
+                continue
+            self.libc = lib
+            break
+        if self.libc is None:
+            return
+        c = ctypes
+
+        class SigEvent(c.Structure):      # struct sigevent: 64 bytes on Linux
+            _fields_ = [('value', c.c_void_p), ('signo', c.c_int), ('notify', c.c_int),
+                        ('function', c.c_void_p), ('attributes', c.c_void_p),
+                        ('pad', c.c_char * 32)]
+
+        class TimeSpec(c.Structure):
+            _fields_ = [('sec', c.c_long), ('nsec', c.c_long)]
+
+        class ITimerSpec(c.Structure):
+            _fields_ = [('interval', TimeSpec), ('value', TimeSpec)]
+
+        self.SigEvent, self.TimeSpec, self.ITimerSpec = SigEvent, TimeSpec, ITimerSpec
+        self.libc.timer_create.argtypes = [c.c_int, c.POINTER(SigEvent),
+                                           c.POINTER(c.c_void_p)]
+        self.libc.timer_settime.argtypes = [c.c_void_p, c.c_int, c.POINTER(ITimerSpec),
+                                            c.c_void_p]
+        self.libc.timer_delete.argtypes = [c.c_void_p]
+
+    def available(self) -> bool:
+        return self.libc is not None
+
+    def call_later(self, delay_s: float, function: str, arg) -> bool:
+        """In `delay_s`, call libc `function(arg)` (arg: an int, or bytes passed as a char *)
+        in a new thread. False when the timer could not be set."""
+        c = self.ct
+        if isinstance(arg, bytes):
+            buf = c.create_string_buffer(arg)
+            self.keep.append(buf)
+            value = c.cast(buf, c.c_void_p).value
+        else:
+            value = int(arg)
+        ev = self.SigEvent(value=value, signo=0, notify=self.SIGEV_THREAD,
+                           function=c.cast(getattr(self.libc, function), c.c_void_p).value)
+        tid = c.c_void_p()
+        if self.libc.timer_create(self.CLOCK_MONOTONIC, c.byref(ev), c.byref(tid)) != 0:
+            return False
+        sec = int(delay_s)
+        spec = self.ITimerSpec(value=self.TimeSpec(sec, int(round((delay_s - sec) * 1e9))))
+        if self.libc.timer_settime(tid, 0, c.byref(spec), None) != 0:
+            self.libc.timer_delete(tid)
+            return False
+        self.timers.append(tid)
+        return True
+
+    def cancel(self):
+        for tid in self.timers:
+            self.libc.timer_delete(tid)
+        self.timers = []
+
+
+class _TeardownGuard:
+    def __init__(self, native, timer):
+        self.native, self.timer = native, timer
+
+    def cancel(self):
+        import faulthandler
+
+        if self.native is not None:
+            self.native.cancel()
+            faulthandler.cancel_dump_traceback_later()
+        if self.timer is not None:
+            self.timer.cancel()
+
+
 def guard_teardown(name: str, timeout_s: float = TEARDOWN_TIMEOUT_S):
-    """Arm a daemon timer for the middleware's teardown (destroy_node, shutdown), which
-    runs after the node's own `close()` has put its data away. Should it not return within
-    `timeout_s` - Fast DDS can block there, e.g. after a peer process was SIGKILLed - the
-    timer prints an error with every thread's stack and ends the process with code 0: the
-    node's work ended cleanly, and a launcher waiting for it would otherwise kill it.
-    Returns the timer (cancel it when the teardown returned)."""
+    """Arm a guard for the middleware's teardown (destroy_node, shutdown), which runs after
+    the node's own `close()` has put its data away. Should it not return within
+    `timeout_s` - Fast DDS can block there, e.g. after a peer process was SIGKILLed, and it
+    does so inside a C call that holds the GIL - the guard prints an error line and every
+    thread's stack and ends the process with code 0: the node's work ended cleanly, and a
+    launcher waiting for it would otherwise kill it. On Linux the guard runs outside the
+    interpreter (libc timers and faulthandler's watchdog thread, see `_NativeTimers`);
+    elsewhere it is a Python timer, which a hang holding the GIL defeats. Returns an object
+    whose `cancel()` disarms it (call it when the teardown returned)."""
     import faulthandler
     import os
     import sys
     import threading
 
+    line = (f'[ERROR] [{name}]: {TEARDOWN_HUNG}: destroy_node/shutdown did not return '
+            f'within {timeout_s:g} s after close(); stacks follow, the process exits now '
+            '(code 0)')
+    native = _NativeTimers()
+    if native.available():
+        sys.stderr.flush()
+        # perror writes the line and ": <errno text>" to stderr, unbuffered
+        if native.call_later(timeout_s, 'perror', line.encode()):
+            faulthandler.dump_traceback_later(timeout_s + 0.2, repeat=False,
+                                              file=sys.stderr, exit=False)
+            if native.call_later(timeout_s + 0.7, '_exit', 0):
+                return _TeardownGuard(native, None)
+            faulthandler.cancel_dump_traceback_later()
+        native.cancel()
+
     def fire():
-        sys.stderr.write(f'[ERROR] [{name}]: {TEARDOWN_HUNG}: destroy_node/shutdown did not '
-                         f'return within {timeout_s:.0f} s after close(); stacks follow, the '
-                         'process exits now (code 0)\n')
+        sys.stderr.write(line + '\n')
         sys.stderr.flush()
         faulthandler.dump_traceback(all_threads=True)
         os._exit(0)
@@ -139,7 +250,7 @@ def guard_teardown(name: str, timeout_s: float = TEARDOWN_TIMEOUT_S):
     t = threading.Timer(timeout_s, fire)
     t.daemon = True
     t.start()
-    return t
+    return _TeardownGuard(None, t)
 
 
 def run(node_factory, args=None, executor_factory=None):

@@ -15,7 +15,13 @@ import sys, time
 from cps_msgs_py.node_utils import guard_teardown
 g = guard_teardown('demo_node', timeout_s=0.5)
 def stuck_in_teardown():
-    time.sleep(float(sys.argv[1]))
+    if sys.argv[2] == 'gil':
+        # a C call that keeps the GIL, as Fast DDS's destroy_node does when it hangs:
+        # ctypes.PyDLL does not release it, so no Python thread runs meanwhile
+        import ctypes
+        ctypes.PyDLL(None).sleep(int(float(sys.argv[1])))
+    else:
+        time.sleep(float(sys.argv[1]))
 stuck_in_teardown()
 g.cancel()
 time.sleep(1.0)       # longer than the guard: it must not fire once cancelled
@@ -23,9 +29,9 @@ sys.exit(3)
 '''
 
 
-def _run(hang_s: float):
+def _run(hang_s: float, how: str = 'sleep'):
     t0 = time.monotonic()
-    p = subprocess.run([sys.executable, '-c', SCRIPT, str(hang_s)], capture_output=True,
+    p = subprocess.run([sys.executable, '-c', SCRIPT, str(hang_s), how], capture_output=True,
                        text=True, timeout=30, cwd=ROOT)
     return p, time.monotonic() - t0
 
@@ -36,6 +42,16 @@ def test_a_hung_teardown_ends_the_process_with_its_stacks():
     assert wall < 10.0                              # not the 20 s the teardown would take
     assert TEARDOWN_HUNG in p.stderr and '[demo_node]' in p.stderr
     assert 'stuck_in_teardown' in p.stderr          # the hung frame is in the stack dump
+
+
+def test_a_teardown_hung_in_c_with_the_gil_held_ends_the_process_too():
+    """CI: the localizer's main thread hung in rclpy's `Node.destroy_when_not_in_use` for
+    10 s and the guard's Python timer never ran, so the launcher killed it (exit -9)."""
+    p, wall = _run(20.0, 'gil')
+    assert p.returncode == 0, p.stderr
+    assert wall < 10.0
+    assert TEARDOWN_HUNG in p.stderr and '[demo_node]' in p.stderr
+    assert 'stuck_in_teardown' in p.stderr          # faulthandler's dump, taken in C
 
 
 def test_a_teardown_that_returns_cancels_the_guard():
