@@ -100,7 +100,7 @@ class NodeProcess:
             except ProcessLookupError:
                 pass
 
-    def stop(self, timeout_s: float = 10.0, interrupt: bool = True) -> int | None:
+    def stop(self, timeout_s: float = 20.0, interrupt: bool = True) -> int | None:
         """SIGINT to the group (unless already sent: a second SIGINT during shutdown kills a
         node uncleanly), wait, then SIGKILL. Returns the exit code."""
         if self.proc is None:
@@ -166,7 +166,7 @@ class Launcher:
                 restarted.append(n.spec.name)
         return restarted
 
-    def stop(self, timeout_s: float = 10.0) -> dict[str, int | None]:
+    def stop(self, timeout_s: float = 20.0) -> dict[str, int | None]:
         for n in self.nodes.values():
             n.signal(signal.SIGINT)
         codes = {}
