@@ -168,6 +168,9 @@ class _NativeTimers:
     def available(self) -> bool:
         return self.libc is not None
 
+    def has(self, function: str) -> bool:
+        return self.libc is not None and hasattr(self.libc, function)
+
     def call_later(self, delay_s: float, function: str, arg) -> bool:
         """In `delay_s`, call libc `function(arg)` (arg: an int, or bytes passed as a char *)
         in a new thread. False when the timer could not be set."""
@@ -232,8 +235,10 @@ def guard_teardown(name: str, timeout_s: float = TEARDOWN_TIMEOUT_S):
     native = _NativeTimers()
     if native.available():
         sys.stderr.flush()
-        # perror writes the line and ": <errno text>" to stderr, unbuffered
-        if native.call_later(timeout_s, 'perror', line.encode()):
+        # warnx(fmt) writes "<program>: <line>" and a newline to stderr, unbuffered ('%'
+        # doubled: the line is its format); perror would add ": Success" (errno 0)
+        fn, arg = ('warnx', line.replace('%', '%%')) if native.has('warnx') else ('perror', line)
+        if native.call_later(timeout_s, fn, arg.encode()):
             faulthandler.dump_traceback_later(timeout_s + 0.2, repeat=False,
                                               file=sys.stderr, exit=False)
             if native.call_later(timeout_s + 0.7, '_exit', 0):

@@ -52,6 +52,8 @@ def test_a_teardown_hung_in_c_with_the_gil_held_ends_the_process_too():
     assert wall < 10.0
     assert TEARDOWN_HUNG in p.stderr and '[demo_node]' in p.stderr
     assert 'stuck_in_teardown' in p.stderr          # faulthandler's dump, taken in C
+    line = next(x for x in p.stderr.splitlines() if TEARDOWN_HUNG in x)
+    assert line.endswith('(code 0)'), line          # the whole line, no errno text after it
 
 
 def test_a_teardown_that_returns_cancels_the_guard():
