@@ -273,13 +273,21 @@ def main(argv=None) -> int:
     ap.add_argument('--parent-strategy', default='paper', choices=sorted(PARENT_STRATEGIES))
     ap.add_argument('--child-strategy', default='error_aware',
                     choices=['eq2', 'random', 'angle_only', 'distance_only', 'error_aware'])
-    ap.add_argument('--timeout-s', type=float, default=900.0, help='wall-clock limit')
+    ap.add_argument('--timeout-s', type=float, default=0.0,
+                    help='wall-clock limit, s (0: none; --stall-s ends a campaign that stops)')
+    ap.add_argument('--stall-s', type=float, default=300.0,
+                    help='end the campaign (phase "stalled") when the coordinator\'s state and '
+                         'the robots\' travel have not changed for this long, s (0: never)')
     ap.add_argument('--no-record', action='store_true', help='do not write campaign.mcap')
     ap.add_argument('--kill', default='', metavar='NODE:SCAN',
                     help='testing: SIGKILL NODE once SCAN scans are merged (it is restarted)')
     args = ap.parse_args(argv)
     if args.children < 2:
         ap.error(f'--children {args.children}: CPS needs at least 2 children')
+    for name in ('timeout_s', 'stall_s'):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 0):
+            ap.error(f'--{name.replace("_", "-")} {v}: must be a finite number >= 0 s')
 
     import domain_coordinator
 
@@ -321,11 +329,18 @@ def main(argv=None) -> int:
         obs = Observer(dom, params, out, record=not args.no_record)
         launcher.start()
         last_line, killed = '', False
+        progress, t_progress = None, time.monotonic()
         try:
             while not stop['flag']:
                 time.sleep(0.25)
                 launcher.poll()
                 st = obs.values('/cps/state')
+                now = time.monotonic()
+                sig = (tuple(sorted(st.items())),
+                       tuple(obs.values(f'/{r}/driver_status').get('travel_m', '')
+                             for r in obs.robots))
+                if sig != progress:
+                    progress, t_progress = sig, now
                 phase = st.get('phase', 'starting')
                 scans = int(st.get('scans', 0) or 0)
                 if kill_node and not killed and scans >= int(kill_at or 1):
@@ -344,8 +359,14 @@ def main(argv=None) -> int:
                 if phase in ('finished', 'failed'):
                     result = {'phase': phase, 'reason': st.get('reason', '')}
                     break
-                if time.monotonic() - t_start > args.timeout_s:
-                    result = {'phase': 'timeout', 'reason': f'{args.timeout_s} s wall limit'}
+                if args.timeout_s and now - t_start > args.timeout_s:
+                    result = {'phase': 'timeout', 'reason': f'{args.timeout_s:g} s wall limit'}
+                    break
+                if args.stall_s and now - t_progress > args.stall_s:
+                    result = {'phase': 'stalled',
+                              'reason': f'no progress for {args.stall_s:g} s: the coordinator '
+                                        f'state ({line}) and the robots\' travel unchanged'}
+                    print(f'[campaign] stalled: {result["reason"]}', flush=True)
                     break
             from std_srvs.srv import Trigger
             res = obs.call(Trigger, '/mapper/save', 60.0)

@@ -73,6 +73,55 @@ def test_killed_mapper_is_restarted_and_no_scan_is_lost(tmp_path):
     assert 'resumed with' in log
 
 
+def test_a_campaign_whose_coordinator_freezes_ends_stalled(tmp_path):
+    """The coordinator SIGSTOPped after the first scan: nothing moves any more, and with
+    `--stall-s 6` (no wall limit) cps-campaign ends the campaign as `stalled` on its own,
+    saves what the mapper holds and writes the metrics; no scan is lost."""
+    import os
+    import re
+    import signal
+    import time
+
+    world = tmp_path / 'yard.yaml'
+    world.write_text(SMALL_WORLD)
+    out = tmp_path / 'out'
+    cmd = [sys.executable, '-m', 'cps_planner.campaign', '--world', str(world), '--out',
+           str(out), '--seed', '3', '--stall-s', '6']
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         cwd=ROOT)
+    lines, pid, stopped_at = [], None, None
+    try:
+        deadline = time.monotonic() + 300
+        for line in p.stdout:
+            lines.append(line)
+            m = re.search(r'started coordinator_node \(pid (\d+)\)', line)
+            if m:
+                pid = int(m.group(1))
+            if pid and stopped_at is None and re.search(r'\] scan 1 cycle', line):
+                os.kill(pid, signal.SIGSTOP)
+                stopped_at = time.monotonic()
+            assert time.monotonic() < deadline, ''.join(lines[-40:])
+        code = p.wait(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        if pid:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    text = ''.join(lines)
+    assert stopped_at is not None, text[-4000:]
+    assert code == 1, text[-4000:]
+    assert '[campaign] stalled: no progress for 6 s' in text, text[-4000:]
+    mt = json.loads((out / 'metrics.json').read_text())
+    assert mt['phase'] == 'stalled' and 'no progress for 6 s' in mt['reason']
+    assert mt['scans'] >= 1 and mt['scans_on_disk'] == mt['scans']
+    assert mt['exit_codes']['coordinator_node'] != 0        # it was frozen, then killed
+    assert all(v == 0 for k, v in mt['exit_codes'].items() if k != 'coordinator_node'), \
+        mt['exit_codes']
+
+
 @pytest.mark.parametrize('module', ['cps_planner.campaign', 'cps_planner.fast_campaign'])
 def test_world_the_team_cannot_start_in_is_refused_before_any_node(tmp_path, module):
     """A 1 m corridor 2.5 m long: the children's rings around the start (at its west end)
