@@ -358,7 +358,8 @@ class _Engine:
             z_min_m=m.z_min_m, z_max_m=m.z_max_m, min_hits=m.min_hits,
             clear_occupied=m.clear_occupied, n_azimuth_bins=m.n_azimuth_bins,
             free_max_range_m=m.free_max_range_m, traversed_radius_m=m.traversed_radius_m,
-            hit_depth_m=m.hit_depth_m, see_through_frees=m.see_through_frees))
+            hit_depth_m=m.hit_depth_m, see_through_frees=m.see_through_frees,
+            see_through_next=m.see_through_next))
         self.planner = build_cps_planner(ns['parent_planner_node'], ns['child_planner_node'])
         # coverage as cps-campaign counts it: cells reachable with the shared robot_radius_m
         # (0.3 m unless set for every node), not the simulated footprint
@@ -535,7 +536,9 @@ class _Engine:
         t = cp.target_xy
         self.say(f'scan {self.scans} cycle {self.cycle}: plan {len(steps)} step(s) to '
                  f'({t[0]:.2f}, {t[1]:.2f}) in {cp.stages_ms["total_ms"]:.0f} ms'
-                 + (' with subgoal retrieval' if cp.subgoal_retrieval else ''))
+                 + (' with subgoal retrieval' if cp.subgoal_retrieval else '')
+                 + (' (retreat: no candidate reachable from here; the children stay)'
+                    if cp.target_rank == -1 else ''))
 
     def current_analysis(self):
         if self.analysis is None or self.analysis[0] != self.map_version:

@@ -302,6 +302,49 @@ def test_see_through_frees_loses_a_wall_seen_from_a_scan_placed_off(room):
     assert not (grids[True][rows, 100] == 100).any()          # and the wall not drawn
 
 
+def test_see_through_next_marks_the_wall_behind_a_face_seen_in_front_of_it(room):
+    # the same scan placed 3 cm off: with see_through_next its returns in column 99, which
+    # it saw through, move on along their rays to column 100, which it did not: the wall
+    # is drawn where it is, a cell thick, and column 99 stays free
+    pose = (6.0, 5.0, LASER_H, 0.0)
+    sc = scan(room, pose[0], pose[1], pose[3], n_az=1800, n_el=48)
+    rows = slice(55, 75)
+    for dx in (-0.03, 0.0):
+        q = (pose[0] + dx, pose[1], LASER_H, 0.0)
+        m = Mapper(params(origin_x=0.03, origin_y=0.03, hit_depth_m=0.02,
+                          see_through_frees=True, see_through_next=True))
+        m.add_scan(sc, q, 0)
+        g = m.grid().data
+        assert (g[rows, 99] == 0).all(), dx
+        assert (g[rows, 100] == 100).all(), dx
+        assert (g[rows, 101] == -1).all(), dx                 # nothing pushed beyond it
+
+
+def test_see_through_next_still_drops_returns_pushed_past_a_corner(stair_room):
+    # a grazing ray pushed past a convex corner lands in free space the scan's other rays
+    # saw through, a cell on too: it is dropped as with see_through_frees alone
+    poses = [(4.6, 3.3, LASER_H, 0.0), (8.7, 5.6, LASER_H, 0.0), (3.0, 7.4, LASER_H, 0.0)]
+    scans = [scan(stair_room, q[0], q[1], q[3], n_az=1800, n_el=48, noise_m=0.005, seed=k)
+             for k, q in enumerate(poses)]
+    grids = {}
+    for key, kw in {'plain': {}, 'frees': dict(see_through_frees=True),
+                    'next': dict(see_through_frees=True, see_through_next=True)}.items():
+        p = params(origin_x=0.03, origin_y=0.03, hit_depth_m=0.02, **kw)
+        m = Mapper(p)
+        for q, sc in zip(poses, scans):
+            m.add_scan(sc, q, 0)
+        grids[key] = m.grid().data
+    solid = _solid_cells(p, _room_boxes()[1:] + STAIR + POSTS)
+    eight = np.ones((3, 3), bool)
+    near = ~solid & ndimage.binary_dilation(solid, eight)
+    faces = solid & ndimage.binary_dilation(~solid, eight)
+    false = {k: int((g[near] == 100).sum()) for k, g in grids.items()}
+    seen = {k: int((g[faces] == 100).sum()) for k, g in grids.items()}
+    assert false['next'] <= false['frees'] + 2 < false['plain'], false
+    assert seen['next'] >= seen['frees'] > 300, seen
+    assert not (grids['next'][solid] == 0).any()
+
+
 def test_points_outside_grid_dropped_and_counted(room_scan):
     pose, pts = room_scan
     p = params(origin_x=1.0, origin_y=0.55, width=50, height=61, voxel_z_max_m=2.0)

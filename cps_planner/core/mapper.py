@@ -47,7 +47,10 @@ returns that range noise put in front of a face on a cell edge. It assumes scans
 well under a cell: a scan placed a few cm off sees its wall's face inside the free cell in
 front of it, behind that cell's centre, and loses those returns, so a wall that only such
 scans saw keeps an unknown gap (measured: nav2_warehouse, real noise, 60 scans instead of 26,
-its planner scanning the gaps). For accurate localization and for measuring, off by default.
+its planner scanning the gaps). With `see_through_next` such a return moves on along its ray,
+half a cell and then a cell, to the first cell the scan did not see through, and marks that
+one: the wall cell behind a face seen a few cm in front of it. A grazing ray pushed past a
+convex corner lands in free space the scan's other rays saw through, and is dropped still.
 
 Traversed space (`add_traversed`, when `traversed_radius_m` > 0): a path a robot drove to its
 end (map frame, as commanded) marks the cells within `traversed_radius_m` of it that were not
@@ -125,6 +128,8 @@ class MapperParams:
     traversed_radius_m: float = 0.0  # cells this close to a driven path stay free (0: off)
     hit_depth_m: float = 0.0         # an in-band return marks the cell this far behind it
     see_through_frees: bool = False  # a scan's returns in a cell it saw through are dropped
+    see_through_next: bool = False   # ... unless the next cell along its ray was not seen
+                                     # through: the return marks that one
 
     def __post_init__(self):
         for name in ('origin_x', 'origin_y', 'voxel_z_min_m', 'voxel_z_max_m', 'z_min_m',
@@ -813,10 +818,12 @@ class Mapper:
             xb, yb = xl[band], yl[band]
             dh = np.hypot(xb, yb)
             np.maximum(dh, f32(1e-6), out=dh)
-            sc = f32(p.hit_depth_m * iv) / dh
+            vx, vy = xb / dh, yb / dh                      # unit horizontal ray
+            sc = f32(p.hit_depth_m * iv)
             r = f32(p.voxel_size_m / p.resolution)
-            bx = (ux[band] + (xb * f32(c) - yb * f32(s)) * sc) * r
-            by = (uy[band] + (xb * f32(s) + yb * f32(c)) * sc) * r
+            gdx, gdy = vx * f32(c) - vy * f32(s), vx * f32(s) + vy * f32(c)   # map frame
+            bx = (ux[band] + gdx * sc) * r
+            by = (uy[band] + gdy * sc) * r
             ci = np.clip(np.floor(bx), 0, p.width - 1).astype(np.int32)
             cj = np.clip(np.floor(by), 0, p.height - 1).astype(np.int32)
         elif self._same_cells:
@@ -860,6 +867,9 @@ class Mapper:
         t4 = time.perf_counter()
         # in-band hits per cell, over the bounding window of the hit cells
         fwin = self._free_window(x, y, z, pose)
+        if p.see_through_frees and p.see_through_next and p.hit_depth_m > 0 and \
+                fwin is not None and ci.shape[0]:
+            ci, cj = self._move_on(ci, cj, bx, by, gdx, gdy, fwin)
         t5 = time.perf_counter()
         if ci.shape[0]:
             i0, i1 = int(ci.min()), int(ci.max()) + 1
@@ -904,6 +914,37 @@ class Mapper:
         self._ids.add(sid)
         self._seq += 1
         return rec
+
+    def _move_on(self, ci, cj, bx, by, gdx, gdy, fwin):
+        """`see_through_next`: the returns in cells whose centre the scan saw through move
+        on along their rays (half a cell, then a cell) to the first cell it did not see
+        through; those with none stay (`see_through_frees` drops them). A scan placed a few
+        cm in front of a wall sees its face in the free cell before it, behind that cell's
+        centre: the wall cell behind gets the return, and the wall no gap. A grazing ray
+        pushed past a convex corner lands in the free space beyond it, which the scan's
+        other rays saw through, and is dropped still."""
+        p = self.params
+        fi0, fi1, fj0, fj1, free = fwin
+
+        def seen_through(a, b):
+            ok = (a >= fi0) & (a < fi1) & (b >= fj0) & (b < fj1)
+            out = np.zeros(a.shape, bool)
+            out[ok] = free[b[ok] - fj0, a[ok] - fi0]
+            return out
+
+        t = np.flatnonzero(seen_through(ci, cj))
+        if t.size == 0:
+            return ci, cj
+        ci, cj = ci.copy(), cj.copy()
+        for step in (0.5, 1.0):
+            ni = np.clip(np.floor(bx[t] + gdx[t] * step), 0, p.width - 1).astype(np.int32)
+            nj = np.clip(np.floor(by[t] + gdy[t] * step), 0, p.height - 1).astype(np.int32)
+            ok = ~seen_through(ni, nj)
+            ci[t[ok]], cj[t[ok]] = ni[ok], nj[ok]
+            t = t[~ok]
+            if t.size == 0:
+                break
+        return ci, cj
 
     def _free_window(self, x, y, z, pose):
         """Polar free-range profile of the scan -> (i0, i1, j0, j1, free): the cells of that

@@ -71,6 +71,10 @@ PARAMS = [
           'same scan saw through are dropped (grazing rays pushed past a convex corner, range '
           'noise); for near-exact localization: a scan placed cm off loses its wall there; '
           'off: occupied wins within a scan'),
+    Param('see_through_next', False, 'with see_through_frees, a return in a cell the '
+          'scan saw through marks the next cell along its ray (half a cell, then a cell on) '
+          'that it did not see through, instead of being dropped: a scan placed a few cm in '
+          "front of a wall marks the wall's cell, and the wall keeps no gap"),
     Param('driver_wait_s', 5.0, 'wall seconds a scan waits for the drivers to report the '
           'goals commanded before it (their traversed paths go in first)', (0.0, 600.0)),
     Param('out_dir', '', 'folder for scans/, model.ply and map.yaml (empty: memory only)'),
@@ -90,6 +94,7 @@ class MapperNode(Node):
                           free_max_range_m=p.free_max_range_m,
                           traversed_radius_m=p.traversed_radius_m,
                           hit_depth_m=p.hit_depth_m, see_through_frees=p.see_through_frees,
+                          see_through_next=p.see_through_next,
                           out_dir=p.out_dir or None)
         self.out = Path(p.out_dir) if p.out_dir else None
         resumed = self.out is not None and any((self.out / 'scans').glob('scan_*.json'))
