@@ -87,6 +87,7 @@ mapper_node:
     traversed_radius_m: 0.4  # cells this close to a path a robot drove to its end stay free, unless occupied when it drove (0: off), m [0.0, 10.0]
     hit_depth_m: 0.0  # an in-band return marks the cell this far behind it along its ray (a wall face on a cell boundary marks the wall cell), m [0.0, 1.0]
     see_through_frees: false  # a scan's in-band returns in a cell whose centre the same scan saw through are dropped (grazing rays pushed past a convex corner, range noise); for near-exact localization: a scan placed cm off loses its wall there; off: occupied wins within a scan
+    see_through_next: false  # with see_through_frees, a return in a cell the scan saw through marks the next cell along its ray (half a cell, then a cell on) that it did not see through, instead of being dropped: a scan placed a few cm in front of a wall marks the wall's cell, and the wall keeps no gap
     driver_wait_s: 5.0  # wall seconds a scan waits for the drivers to report the goals commanded before it (their traversed paths go in first) [0.0, 600.0]
     out_dir: ''  # folder for scans/, model.ply and map.yaml (empty: memory only)
     model_max_points: 200000  # points in the /mapper/model preview [0, 10000000]
@@ -136,6 +137,8 @@ child_planner_node:
     subgoal_step_m: 3.0  # extra subgoal stations every this many m of path [0.1, 100.0]
     max_target_tries: 5  # candidates tried when one is unreachable with CPS [1, 100]
     blocked_radius_m: 0.5  # round a sight line the total station found blocked (/cps/blocked_sight), children are not placed this close to it again, m [0.0, 100.0]
+    retreat_tries: 8  # when no candidate is reachable from where the parent stands, it moves (the children staying) to the most open cell that sees every child and plans again from there; this many such cells are tried (0: off) [0, 100]
+    retreat_radius_m: 1.0  # a retreat moves at least this far, and none starts within this distance of an earlier retreat's start or end, m [0.0, 100.0]
     markers_max_points: 4000  # cap of points per marker [10, 1000000]
 
 coordinator_node:

@@ -288,3 +288,51 @@ def replace_radius(planner, r):
     from dataclasses import replace
 
     return replace(planner.params.parent.map, robot_radius_m=r)
+
+
+def test_a_trapped_parent_retreats_to_where_it_sees_every_child():
+    """A recorded state (willow_office, in-process engine, 3 children, seed 1, the last of
+    232 scans; 12 m x 20 m of its map round the parent): the parent stands in a room off a
+    corridor, the children in the corridor. No station on the way to any candidate has an
+    AND region with a valid placement of three children, and the campaign ended there at
+    coverage 0.951. With `retreat_tries` the parent moves, the children staying, to the most
+    open cell that sees them all, and from there a candidate is reachable."""
+    from types import SimpleNamespace
+
+    from cps_msgs_py.grid import GridMap
+    from cps_planner.core.visibility import line_of_sight
+    from cps_planner.nodes.planners import build_planner, CHILD
+
+    rec = np.load(Path(__file__).parent / 'data' / 'willow_trapped.npz')
+    g = GridMap(data=rec['data'].astype(np.int8), resolution=0.1,
+                origin_x=float(rec['origin'][0]), origin_y=float(rec['origin'][1]))
+    p, kids, ranked = rec['parent'], rec['children'], rec['ranked']
+    ns = SimpleNamespace(**{q.name: q.default for q in CHILD})
+    assert ns.retreat_tries > 0                      # on by default
+    ns.retreat_tries = 0
+    off = build_planner(ns, child=True)
+    state, reason, *_ = off.plan_team(off.analyze(g), p, kids, ranked)
+    assert state == 'unreachable' and 'at 0.0 m' in reason, reason
+    ns.retreat_tries = 8
+    pl = build_planner(ns, child=True)
+    ana = pl.analyze(g)
+    state, reason, sub, tgt, rank, steps, paths, stages = pl.plan_team(ana, p, kids, ranked)
+    assert state == 'planned' and rank == -1 and stages['retreat'] == 1.0, reason
+    (step,) = steps
+    q = np.asarray(step.parent_xy)
+    assert np.hypot(*(q - p)) >= pl.params.retreat_radius_m
+    assert np.allclose(step.children_xy, kids)                 # the children stay
+    assert set(paths) == {'parent'}
+    assert line_of_sight(ana, np.repeat(q[None], len(kids), 0), kids).all()
+    d = np.hypot(*(kids - q).T)
+    assert (d >= pl.params.visibility.min_range_m - 1e-9).all()
+    # asked again from the same state (a node plans on each input): the same retreat
+    again = pl.plan_team(ana, p, kids, ranked)
+    assert again[4] == -1 and np.allclose(again[5][0].parent_xy, q)
+    # from where it retreated to, a candidate is reachable
+    state2, reason2, _, _, rank2, *_ = pl.plan_team(ana, q, kids, ranked)
+    assert state2 == 'planned' and rank2 >= 0, reason2
+    # stuck again there (here: with only the candidates it could not reach): no second
+    # retreat from a retreat's end, so a campaign cannot go back and forth
+    moved = kids + np.array([0.0, 0.2])
+    assert pl._retreat(ana, q, moved, None, None, None) is None

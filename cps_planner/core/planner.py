@@ -19,7 +19,7 @@ from cps_msgs_py.grid import GridMap
 from cps_planner.core.child import ChildParams
 from cps_planner.core.parent import ParentParams, ParentPlan, ParentPlanner, PlanningError
 from cps_planner.core.paths import path_planner, PathError, PathParams, SafePath
-from cps_planner.core.subgoal import SubgoalParams, SubgoalPlan, SubgoalPlanner
+from cps_planner.core.subgoal import PlanStep, SubgoalParams, SubgoalPlan, SubgoalPlanner
 from cps_planner.core.visibility import VisibilityParams
 
 PARENT_RULES = ('eq1', 'nearest_frontier')
@@ -38,6 +38,8 @@ class PlannerParams:
     narrow_max_sigma_m: float = 0.05  # ... only while the parent's position sigma is this
     close_min_range_m: float = 0.0   # the last resort's least child-station distance (m;
     #                                  0 or >= visibility.min_range_m: none), see _subgoal_planners
+    retreat_tries: int = 0           # retreat stations tried when nothing is reachable (0: off)
+    retreat_radius_m: float = 1.0    # a retreat moves at least this far; once per place
 
     def __post_init__(self):
         if self.parent_rule not in PARENT_RULES:
@@ -51,6 +53,13 @@ class PlannerParams:
         r = self.narrow_max_sigma_m
         if not isinstance(r, (int, float)) or isinstance(r, bool) or math.isnan(r) or r < 0:
             raise PlanningError('narrow_max_sigma_m', r, 'must be a number >= 0 m (inf: any)')
+        if not isinstance(self.retreat_tries, int) or isinstance(self.retreat_tries, bool) \
+                or self.retreat_tries < 0:
+            raise PlanningError('retreat_tries', self.retreat_tries, 'must be an int >= 0')
+        r = self.retreat_radius_m
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
+                or r < 0:
+            raise PlanningError('retreat_radius_m', r, 'must be a finite number >= 0 m')
         r = self.close_min_range_m
         if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
                 or r < 0:
@@ -117,6 +126,7 @@ class CpsPlanner:
         self._narrow: CpsPlanner | None = None
         self._conf_analysis = None
         self._narrow_cache = None
+        self._retreats: list = []          # (from_xy, to_xy) of the retreats planned
 
     def narrow_allowed(self, parent_cov) -> bool:
         """The narrow clearance is a last resort only while the parent's position is known
@@ -244,14 +254,9 @@ class CpsPlanner:
 
         return analyze(grid, self.params.parent.map, crop=True)
 
-    def plan_team(self, analysis, parent_xy, children_xy, ranked_xy, child_names=None,
-                  parent_cov=None, blocked_lines=None):
-        """The child half: the first ranked target reachable with the CPS constraints, its
-        subgoal steps (each with Eq. (2) child positions) and the first step's safe paths.
-        parent_cov: the parent's pose covariance now ((4, 4) x, y, z, yaw or ROS (6, 6);
-        m², rad²), used by the 'error_aware' child strategy (None: an exact pose).
-        blocked_lines: sight lines the total station found blocked ((M, 2, 2), station xy
-        and child xy, m; `ChildPlanner.set_blocked`). Returns (state, reason, subgoal plan, target_xy, rank, steps, paths, stages_ms)."""
+    def _plan_team_tiers(self, analysis, parent_xy, children_xy, ranked_xy, child_names=None,
+                         parent_cov=None, blocked_lines=None):
+        """`plan_team` without the retreat: the configured clearance, then the narrow one."""
         error = None
         try:
             out = self._plan_team(analysis, parent_xy, children_xy, ranked_xy, child_names,
@@ -286,6 +291,124 @@ class CpsPlanner:
             return (out[0], f'{out[1]} (and with every robot\'s clearance down to {r:g} m: '
                     f'{res[1]})', *out[2:7], stages)
         return (*res[:7], stages)
+
+    def plan_team(self, analysis, parent_xy, children_xy, ranked_xy, child_names=None,
+                  parent_cov=None, blocked_lines=None):
+        """The child half: the first ranked target reachable with the CPS constraints, its
+        subgoal steps (each with Eq. (2) child positions) and the first step's safe paths.
+        parent_cov: the parent's pose covariance now ((4, 4) x, y, z, yaw or ROS (6, 6);
+        m², rad²), used by the 'error_aware' child strategy (None: an exact pose).
+        blocked_lines: sight lines the total station found blocked ((M, 2, 2), station xy
+        and child xy, m; `ChildPlanner.set_blocked`). Returns (state, reason, subgoal plan,
+        target_xy, rank, steps, paths, stages_ms); rank is -1 for a retreat.
+
+        The retreat (`retreat_tries` > 0): when no ranked candidate is reachable from where
+        the parent stands (a parent in a small room, no cell beyond the door for the
+        children that both it and a station outside see), the parent moves, with the
+        children where they are, to the most open traversable cell from which it sees every
+        child (all of them were measured from here, so they are landmarks already), and
+        plans from there. Once per place: not from within `retreat_radius_m` of an earlier
+        retreat's start or end."""
+        out = self._plan_team_tiers(analysis, parent_xy, children_xy, ranked_xy, child_names,
+                                    parent_cov, blocked_lines)
+        if out[0] != 'unreachable' or len(ranked_xy) == 0 or self.params.retreat_tries <= 0:
+            return out
+        t0 = time.perf_counter()
+        res = self._retreat(analysis, parent_xy, children_xy, child_names, parent_cov,
+                            blocked_lines)
+        stages = dict(out[7])
+        stages['retreat_ms'] = (time.perf_counter() - t0) * 1e3
+        stages['team_ms'] = stages.get('team_ms', 0.0) + stages['retreat_ms']
+        if res is None:
+            return out
+        sub, q, steps, paths = res
+        stages['retreat'] = 1.0
+        return 'planned', '', sub, q, -1, steps, paths, stages
+
+    def _retreat(self, analysis, parent_xy, children_xy, child_names, parent_cov,
+                 blocked_lines):
+        """(subgoal plan, target, steps, paths) of a retreat, or None (see `plan_team`)."""
+        from cps_planner.core.visibility import components, visibility_field
+
+        p = self.params
+        px = np.asarray(parent_xy, dtype=float).reshape(2)
+        kids = np.asarray(children_xy, dtype=float).reshape(-1, 2)
+        if not (np.isfinite(px).all() and np.isfinite(kids).all()):
+            return None
+        rr = p.retreat_radius_m
+        same = [b for a, b, k in self._retreats if np.hypot(*(px - a)) < 0.05 and
+                k.shape == kids.shape and np.abs(k - kids).max() < 0.05]
+        if not same and any(np.hypot(*(px - a)) < rr or np.hypot(*(px - b)) < rr
+                            for a, b, _ in self._retreats):
+            return None
+        vis = p.visibility
+        comps = components(analysis)
+        lab = comps.label_at(analysis, px)
+        if lab == 0:
+            return None
+        g = analysis.grid
+        reach = comps.labels == lab
+
+        def most_open(mask, spacing):
+            """The cells of `mask` at least retreat_radius_m from the parent, most open
+            first, `spacing` apart, at most retreat_tries of them."""
+            jj, ii = np.nonzero(mask)
+            x, y = g.cell_to_world(ii, jj)
+            xy = np.stack([np.atleast_1d(np.asarray(x, float)),
+                           np.atleast_1d(np.asarray(y, float))], axis=1)
+            far = np.hypot(xy[:, 0] - px[0], xy[:, 1] - px[1]) >= rr
+            xy, clear = xy[far], analysis.clearance_m[jj[far], ii[far]]
+            out: list = []
+            for k in np.argsort(-clear, kind='stable'):
+                if all(np.hypot(*(xy[k] - q)) >= spacing for q in out):
+                    out.append(xy[k])
+                    if len(out) >= p.retreat_tries:
+                        break
+            return out
+
+        if same:                  # asked again from the same state: the same retreat
+            picks = list(same[:1])
+        else:
+            # first where it sees every child (they stay, landmarks already), then anywhere
+            # it sees from here within the total station's range (the children re-placed)
+            sees_all = reach.copy()
+            for c in kids:
+                sees_all &= visibility_field(analysis, c, vis.max_range_m, vis.min_range_m,
+                                             vis.unknown_blocks_sight)
+            picks = most_open(sees_all, rr)
+            seen = reach & visibility_field(analysis, px, vis.max_range_m, rr,
+                                            vis.unknown_blocks_sight)
+            picks += most_open(seen & ~sees_all, max(rr, 2.0))
+        if not picks:
+            return None
+        names = list(child_names) if child_names is not None else \
+            [f'child{k + 1}' for k in range(kids.shape[0])]
+        for planner in self._subgoal_planners():
+            planner.child_planner.set_prior(px, parent_cov)
+            planner.child_planner.set_blocked(blocked_lines)
+            for q in picks:
+                cp = planner.child_planner.plan(analysis, px, q, kids)
+                if not cp.valid:
+                    continue
+                step = PlanStep(from_xy=px, parent_xy=q, children_xy=cp.targets_xy,
+                                child_plan=cp, leg_xy=np.array([px, q]),
+                                arc_m=float(np.hypot(*(q - px))), is_vertex=True)
+                paths: dict = {}
+                pp = path_planner(analysis, p.paths)
+                try:
+                    for name, a, b in [('parent', px, q)] + [
+                            (names[c], kids[c], cp.targets_xy[c]) for c in range(len(kids))]:
+                        if np.hypot(*(np.asarray(b) - a)) >= 1e-6:
+                            paths[name] = pp.plan(a, b)
+                except PathError:
+                    continue
+                sub = SubgoalPlan(steps=(step,), path_xy=np.array([px, q]), graph=None,
+                                  reachable=True, reason='', used_subgoals=False)
+                if not same:
+                    self._retreats.append((px.copy(), np.asarray(q, float).copy(),
+                                           kids.copy()))
+                return sub, (float(q[0]), float(q[1])), (step,), paths
+        return None
 
     @staticmethod
     def _any_stuck(analysis, parent_xy, children_xy) -> bool:

@@ -498,7 +498,9 @@ class CoordinatorNode(Node):
         self.deadline = None
         t = stations[-1]
         self.log(f'plan: {len(steps)} step(s) to target ({t[0]:.2f}, {t[1]:.2f}), candidate '
-                 f'rank {st.get("rank", "?")}' + (' with subgoal retrieval'
+                 f'rank {st.get("rank", "?")}'
+                 + (' (a retreat: the children stay)' if st.get('rank') == '-1' else '')
+                 + (' with subgoal retrieval'
                                                    if len(steps) > 1 else ''))
         self.publish_state()
 

@@ -119,6 +119,12 @@ CHILD = SHARED + [
     Param('blocked_radius_m', 0.5, 'round a sight line the total station found blocked '
           '(/cps/blocked_sight), children are not placed this close to it again, m',
           (0.0, 100.0)),
+    Param('retreat_tries', 8, 'when no candidate is reachable from where the parent '
+          'stands, it moves (the children staying) to the most open cell that sees every '
+          'child and plans again from there; this many such cells are tried (0: off)',
+          (0, 100)),
+    Param('retreat_radius_m', 1.0, 'a retreat moves at least this far, and none starts '
+          'within this distance of an earlier retreat\'s start or end, m', (0.0, 100.0)),
     Param('markers_max_points', 4000, 'cap of points per marker', (10, 1000000)),
 ]
 
@@ -171,6 +177,7 @@ def build_planner(p, child: bool) -> CpsPlanner:
                                         unknown_blocks_sight=p.unknown_blocks_sight),
             subgoal=SubgoalParams(max_step_m=p.subgoal_step_m),
             max_target_tries=p.max_target_tries,
+            retreat_tries=int(p.retreat_tries), retreat_radius_m=float(p.retreat_radius_m),
             close_min_range_m=(p.ts_min_range_m + p.ts_range_margin_last_m
                                if p.ts_range_margin_last_m < p.ts_range_margin_m else 0.0))
     return CpsPlanner(PlannerParams(parent=parent, parent_rule=rule,
@@ -511,10 +518,12 @@ class ChildPlannerNode(_MapInput, Node):
         ang = np.degrees(cp.min_angle_rad) if np.isfinite(cp.min_angle_rad) else float('nan')
         narrow = f' with the narrow clearance {self.p.narrow_radius_m:g} m' \
             if 'narrow_team_ms' in stages else ''
+        retreat = ' (retreat: no candidate is reachable from here; the children stay)' \
+            if rank == -1 else ''
         self.get_logger().info(
             f'child plan: {len(steps)} step(s) to ({target[0]:.2f}, {target[1]:.2f}) (rank '
-            f'{rank}){" via subgoals" if sub.used_subgoals else ""}{narrow}; first step children '
-            f'{np.round(steps[0].children_xy, 2).tolist()}, angle {ang:.0f} deg, in '
+            f'{rank}){retreat}{" via subgoals" if sub.used_subgoals else ""}{narrow}; first '
+            f'step children {np.round(steps[0].children_xy, 2).tolist()}, angle {ang:.0f} deg, in '
             f'{stages["analysis_and_team_ms"]:.0f} ms')
 
     def publish_markers(self, sub, stamp):
