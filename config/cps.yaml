@@ -7,7 +7,7 @@
     use_sim_time: true  # every node follows /clock from world_node
     map_frame: 'map'
     parent_name: 'parent'
-    child_names: ['child1', 'child2']
+    child_names: ['child1', 'child2', 'child3']
 
 world_node:
   ros__parameters:
@@ -85,9 +85,9 @@ mapper_node:
     n_azimuth_bins: 1800  # free-range profile bins per scan [8, 100000]
     free_max_range_m: 30.0  # cells farther from the scanner are not freed, m [0.1, 1000.0]
     traversed_radius_m: 0.4  # cells this close to a path a robot drove to its end stay free, unless occupied when it drove (0: off), m [0.0, 10.0]
-    hit_depth_m: 0.0  # an in-band return marks the cell this far behind it along its ray (a wall face on a cell boundary marks the wall cell), m [0.0, 1.0]
-    see_through_frees: false  # a scan's in-band returns in a cell whose centre the same scan saw through are dropped (grazing rays pushed past a convex corner, range noise); for near-exact localization: a scan placed cm off loses its wall there; off: occupied wins within a scan
-    see_through_next: false  # with see_through_frees, a return in a cell the scan saw through marks the next cell along its ray (half a cell, then a cell on) that it did not see through, instead of being dropped: a scan placed a few cm in front of a wall marks the wall's cell, and the wall keeps no gap
+    hit_depth_m: 0.02  # an in-band return marks the cell this far behind it along its ray (a wall face on a cell boundary marks the wall cell), m [0.0, 1.0]
+    see_through_frees: true  # a scan's in-band returns in a cell whose centre the same scan saw through are dropped (grazing rays pushed past a convex corner, range noise; a scan placed cm off keeps its wall with see_through_next); off: occupied wins within a scan
+    see_through_next: true  # with see_through_frees, a return in a cell the scan saw through marks the next cell along its ray (half a cell, then a cell on) that it did not see through, instead of being dropped: a scan placed a few cm in front of a wall marks the wall's cell, and the wall keeps no gap
     driver_wait_s: 5.0  # wall seconds a scan waits for the drivers to report the goals commanded before it (their traversed paths go in first) [0.0, 600.0]
     out_dir: ''  # folder for scans/, model.ply and map.yaml (empty: memory only)
     model_max_points: 200000  # points in the /mapper/model preview [0, 10000000]
@@ -129,6 +129,7 @@ child_planner_node:
     d_target_m: 3.0  # Eq. 2 target distance D_t, m [0.0, 1000.0]
     theta_target_deg: 90.0  # Eq. 2 target angle theta_t, degrees [0.0, 180.0]
     min_separation_m: 1.0  # least distance between two children, m [0.0, 100.0]
+    min_separation_last_m: 0.6  # when nothing is reachable otherwise, the very last resort lets the children stand this close to each other (not below min_separation_m: off), m [0.0, 100.0]
     ts_min_range_m: 1.3  # total station shortest distance, m [0.0, 100.0]
     ts_max_range_m: 30.0  # total station working distance used for planning, m [1.0, 3000.0]
     ts_range_margin_m: 0.2  # children are planned this far inside the working distance, for arrival and pose errors, m [0.0, 100.0]

@@ -2,7 +2,7 @@
 
 Names are absolute; `{robot}` stands for any robot name, `{parent}` for the parent robot and
 `{child}` for each child (robot names are the `parent_name` / `child_names` parameters,
-default `parent`, `child1`, `child2`, ...). Use `Topic.name_for(...)` to fill them in.
+default `parent`, `child1`, `child2`, `child3`). Use `Topic.name_for(...)` to fill them in.
 
 The README's topic table is generated from `TOPICS` and `SERVICES` (`markdown_table()`), and a
 test checks that the README holds the current table.
@@ -23,9 +23,14 @@ LASER_FRAME_SUFFIX = 'laser'
 TOTAL_STATION_FRAME_SUFFIX = 'total_station'
 
 DEFAULT_PARENT = 'parent'
+# The default team: three children. Each is measured from both stations of a step, so a
+# third one fixes the parent's heading better than two (willow_office: final error 34-57 mm
+# over 7-9 km instead of 96 mm over 5 km), and that pose consistency is what lets the map keep
+# 0.7 m doors open. Any number >= 2 works (`child_names`, `--children N`).
+DEFAULT_N_CHILDREN = 3
 
 
-def default_children(n: int = 2) -> list[str]:
+def default_children(n: int = DEFAULT_N_CHILDREN) -> list[str]:
     return [f'child{k + 1}' for k in range(n)]
 
 

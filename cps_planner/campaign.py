@@ -25,6 +25,8 @@ import time
 import numpy as np
 import yaml
 
+from cps_msgs_py.topics import DEFAULT_N_CHILDREN
+
 PACKAGE = 'cps_planner'
 NODES = [   # (process name, module)
     ('world_node', 'cps_sim.nodes.world_node'),
@@ -268,7 +270,7 @@ def main(argv=None) -> int:
     ap.add_argument('--out', required=True, help='output folder (replaced)')
     ap.add_argument('--seed', type=int, default=1)
     ap.add_argument('--params', help='YAML of parameter overrides (node: ros__parameters:)')
-    ap.add_argument('--children', type=int, default=2)
+    ap.add_argument('--children', type=int, default=DEFAULT_N_CHILDREN)
     ap.add_argument('--max-scans', type=int, default=0, help='0: until the planner is done')
     ap.add_argument('--parent-strategy', default='paper', choices=sorted(PARENT_STRATEGIES))
     ap.add_argument('--child-strategy', default='error_aware',

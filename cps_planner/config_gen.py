@@ -11,6 +11,8 @@ import importlib
 import math
 import sys
 
+from cps_msgs_py.topics import default_children
+
 # node name (as in the YAML) -> module holding its parameter table, and the table's name
 NODE_PARAMS = {
     'world_node': ('cps_sim.nodes.world_node', 'PARAMS'),
@@ -23,7 +25,7 @@ NODE_PARAMS = {
     'coordinator_node': ('cps_planner.nodes.coordinator_node', 'PARAMS'),
 }
 # keys every node shares: written once under /**
-SHARED = {'map_frame': 'map', 'parent_name': 'parent', 'child_names': ['child1', 'child2']}
+SHARED = {'map_frame': 'map', 'parent_name': 'parent', 'child_names': default_children()}
 
 
 def _value(v) -> str:

@@ -37,6 +37,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from cps_msgs_py.errors import FieldError
+from cps_msgs_py.topics import DEFAULT_N_CHILDREN
 from cps_planner.campaign import PARENT_STRATEGIES
 from cps_planner.core.cps_cycle import (cycle_actions, Drive, Measure, PlanStep,
                                          plan_outcome, recovery_actions, retrace, Scan)
@@ -207,7 +208,7 @@ def _coerce(where: str, param, value):
     return value
 
 
-def node_parameters(world, world_file: str, seed: int = 1, children: int = 2,
+def node_parameters(world, world_file: str, seed: int = 1, children: int = DEFAULT_N_CHILDREN,
                     max_scans: int = 0, parent_strategy: str = 'paper',
                     child_strategy: str = 'error_aware', params: dict | None = None,
                     tables: dict | None = None) -> dict:
@@ -748,7 +749,8 @@ class _Engine:
             resection_angles_deg=tuple(self.resection_angles))
 
 
-def run_campaign(world_path_or_world, seed: int = 1, children: int = 2, max_scans: int = 0,
+def run_campaign(world_path_or_world, seed: int = 1, children: int = DEFAULT_N_CHILDREN,
+                 max_scans: int = 0,
                  parent_strategy: str = 'paper', child_strategy: str = 'error_aware',
                  params: dict | None = None, out_dir=None, progress=print,
                  report: bool = False) -> CampaignResult:
@@ -828,7 +830,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog='fast_campaign', description=__doc__.split('\n\n')[0])
     ap.add_argument('--world', required=True, help='world file (polygon YAML or map_server)')
     ap.add_argument('--seed', type=int, default=1)
-    ap.add_argument('--children', type=int, default=2)
+    ap.add_argument('--children', type=int, default=DEFAULT_N_CHILDREN)
     ap.add_argument('--max-scans', type=int, default=0, help='0: until the planner is done')
     ap.add_argument('--parent-strategy', default='paper', choices=sorted(PARENT_STRATEGIES))
     ap.add_argument('--child-strategy', default='error_aware', choices=sorted(CHILD_STRATEGIES))

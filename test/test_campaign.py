@@ -38,7 +38,7 @@ def test_short_campaign_writes_every_output(tmp_path):
     assert m['scans'] == 4 and m['scans_on_disk'] == 4
     assert m['phase'] == 'finished'
     assert 0.3 < m['coverage'] <= 1.0
-    assert m['parent_travel_m'] > 1.0 and len(m['child_travel_m']) == 2
+    assert m['parent_travel_m'] > 1.0 and len(m['child_travel_m']) == 3   # the default team
     assert 0.0 <= m['final_parent_error_m'] < 0.05
     assert m['predicted_sigma_m'] > 0
     assert all(v == 0 for v in m['exit_codes'].values()), m['exit_codes']
@@ -153,19 +153,24 @@ def test_world_the_team_cannot_start_in_is_refused_before_any_node(tmp_path, mod
 
 
 def test_team_leaves_a_room_behind_a_07m_door_over_dds(tmp_path):
-    """Six rooms behind 0.7 m doors, the team in the south-west one: the map draws each door
-    5 cells wide, where 0.3 m of clearance needs 7. Over DDS the two planner halves and
-    get_plan fall back to the narrow clearance (0.25 m) on their own, and the fourth scan
-    is taken in another room."""
+    """Six rooms behind 0.7 m doors, the team in the south-west one. With the mapper of
+    before (`hit_depth_m` 0, no `see_through_frees`), which puts half the returns of a face
+    on a cell edge in the cell in front of it, the map draws each door 5 cells wide, where
+    0.3 m of clearance needs 7. Over DDS the two planner halves and get_plan fall back to
+    the narrow clearance (0.25 m) on their own, and the fourth scan is taken in another
+    room."""
     from cps_sim.map_io import write_map_server
 
     from planning_maps import offices
 
     write_map_server(offices(0.7), tmp_path / 'offices.yaml')
+    (tmp_path / 'thick.yaml').write_text(
+        'mapper_node:\n  ros__parameters:\n    hit_depth_m: 0.0\n'
+        '    see_through_frees: false\n    see_through_next: false\n')
     out = tmp_path / 'out'
     cmd = [sys.executable, '-m', 'cps_planner.campaign', '--world',
            str(tmp_path / 'offices.yaml'), '--out', str(out), '--seed', '1',
-           '--max-scans', '4', '--timeout-s', '300']
+           '--max-scans', '4', '--timeout-s', '300', '--params', str(tmp_path / 'thick.yaml')]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=400, cwd=ROOT)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     m = json.loads((out / 'metrics.json').read_text())

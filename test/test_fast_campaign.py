@@ -237,22 +237,34 @@ def test_comb_of_channels_is_covered():
 def test_rooms_behind_07m_doors_are_entered():
     """Six rooms whose 0.7 m doors a 0.3 m robot fits through with a cell to spare (7 free
     cells on the 0.1 m grid; the coverage counts them reachable). The walls' faces lie on
-    cell edges, so half the returns from a face land in the cell in front of it by the sign
-    of the range noise, every wall is drawn a cell thick and each door 5 cells wide: with
-    the configured 0.3 m alone the team never left the room it started in (3 scans,
-    coverage 0.25). The planners' last resort, every robot with 0.25 m of clearance when
-    nothing is left to plan with 0.3 m (`narrow_radius_m`), takes the team through."""
+    cell edges. With the mapper of before (`hit_depth_m` 0, no `see_through_frees`) half the
+    returns from a face land in the cell in front of it by the sign of the range noise,
+    every wall is drawn a cell thick and each door 5 cells wide: with the configured 0.3 m
+    alone the team never left the room it started in (3 scans, coverage 0.25). The
+    planners' last resort, every robot with 0.25 m of clearance when nothing is left to plan
+    with 0.3 m (`narrow_radius_m`), takes the team through. The mapper's defaults (each
+    return 2 cm on into its wall, `see_through_frees` with `see_through_next`) draw the
+    doors as they are, most of them at least: with 0.3 m and no last resort the team gets
+    through into most rooms (coverage 0.953 measured)."""
     from cps_sim.world import world_from_grid
 
     w = world_from_grid(offices(0.7), name='offices', start_xy=(2.05, 2.55))
-    res = run_campaign(w, seed=1, progress=None)
+    thick = {'ros__parameters': {'hit_depth_m': 0.0, 'see_through_frees': False,
+                                 'see_through_next': False}}
+    res = run_campaign(w, seed=1, progress=None, params={'mapper_node': thick})
     assert res.phase == 'finished' and res.coverage >= 0.99, (res.coverage, res.reason)
     rooms = {(int(x // 4.0), int(y > 6.6)) for _, x, y in res.stations if not 5.0 < y < 6.6}
     assert len(rooms) >= 3, res.stations
     off = {'ros__parameters': {'narrow_radius_m': 0.0}}
     res = run_campaign(w, seed=1, progress=None, max_scans=6,
-                       params={'parent_planner_node': off, 'child_planner_node': off})
+                       params={'parent_planner_node': off, 'child_planner_node': off,
+                               'mapper_node': thick})
     assert res.coverage < 0.5 and res.scans < 6, (res.coverage, res.scans)
+    res = run_campaign(w, seed=1, progress=None,
+                       params={'parent_planner_node': off, 'child_planner_node': off})
+    assert res.phase == 'finished' and res.coverage >= 0.9, (res.coverage, res.reason)
+    rooms = {(int(x // 4.0), int(y > 6.6)) for _, x, y in res.stations if not 5.0 < y < 6.6}
+    assert len(rooms) >= 3, res.stations
 
 
 def test_rotated_map_is_covered(tmp_path):

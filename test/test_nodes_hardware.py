@@ -27,9 +27,10 @@ def hardware(tmp_path_factory):
     log_dir = tmp_path_factory.mktemp('hw_logs')
     with ros_domain() as dom:
         nodes = Nodes(dom, log_dir)
-        common = {'world_file': WORLD, 'use_sim_time': True}
+        team = ['child1', 'child2']
+        common = {'world_file': WORLD, 'use_sim_time': True, 'child_names': team}
         nodes.start('world_node', 'cps_sim.nodes.world_node',
-                    {'world_file': WORLD, 'sim_rate': 50.0})
+                    {'world_file': WORLD, 'sim_rate': 50.0, 'child_names': team})
         nodes.start('total_station_node', 'cps_sim.nodes.total_station_node', common)
         nodes.start('laser_scanner_node', 'cps_sim.nodes.laser_scanner_node', common)
         client = Client(dom)
@@ -141,7 +142,8 @@ def test_emulators_refuse_to_stamp_before_the_clock(tmp_path):
 
     with ros_domain() as dom:
         nodes = Nodes(dom, tmp_path / 'logs')
-        common = {'world_file': WORLD, 'use_sim_time': True}
+        common = {'world_file': WORLD, 'use_sim_time': True,
+                  'child_names': ['child1', 'child2']}
         nodes.start('total_station_node', 'cps_sim.nodes.total_station_node', common)
         nodes.start('laser_scanner_node', 'cps_sim.nodes.laser_scanner_node', common)
         c = Client(dom)

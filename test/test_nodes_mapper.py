@@ -32,7 +32,7 @@ def mapper(tmp_path_factory):
     with ros_domain() as dom:
         nodes = Nodes(dom, tmp / 'logs')
         nodes.start('world_node', 'cps_sim.nodes.world_node',
-                    {'world_file': WORLD, 'sim_rate': 50.0})
+                    {'world_file': WORLD, 'sim_rate': 50.0, 'child_names': ['child1', 'child2']})
         nodes.start('laser_scanner_node', 'cps_sim.nodes.laser_scanner_node',
                     {'world_file': WORLD, 'use_sim_time': True})
         m = nodes.start('mapper_node', 'cps_planner.nodes.mapper_node',

@@ -43,7 +43,8 @@ def planner(tmp_path_factory):
         nodes = Nodes(dom, tmp)
         proc = nodes.start('planner_node', 'cps_planner.nodes.planner_node',
                            params_files=[ROOT / 'config' / 'cps.yaml'],
-                           params={'use_sim_time': False})
+                           params={'use_sim_time': False,
+                                   'child_names': ['child1', 'child2']})
         c = Client(dom)
         for t, cls, q in (('/planner/parent_target', PoseStamped, qos.PLAN),
                           ('/planner/subgoals', Path, qos.PLAN),

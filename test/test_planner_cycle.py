@@ -309,7 +309,8 @@ def test_a_trapped_parent_retreats_to_where_it_sees_every_child():
     p, kids, ranked = rec['parent'], rec['children'], rec['ranked']
     ns = SimpleNamespace(**{q.name: q.default for q in CHILD})
     assert ns.retreat_tries > 0                      # on by default
-    ns.retreat_tries = 0
+    # (the closer children of the last tier get it out too, see the next test)
+    ns.retreat_tries, ns.min_separation_last_m = 0, 0.0
     off = build_planner(ns, child=True)
     state, reason, *_ = off.plan_team(off.analyze(g), p, kids, ranked)
     assert state == 'unreachable' and 'at 0.0 m' in reason, reason
@@ -336,3 +337,28 @@ def test_a_trapped_parent_retreats_to_where_it_sees_every_child():
     # retreat from a retreat's end, so a campaign cannot go back and forth
     moved = kids + np.array([0.0, 0.2])
     assert pl._retreat(ana, q, moved, None, None, None) is None
+
+
+def test_the_last_tier_lets_three_children_stand_closer_to_each_other():
+    """The same recorded state: with the children down to `min_separation_last_m` (0.6 m)
+    apart, the first step out of the room has a placement, and some pair in it stands
+    closer than `min_separation_m` (1 m) but none closer than 0.6 m."""
+    from types import SimpleNamespace
+
+    from cps_msgs_py.grid import GridMap
+    from cps_planner.nodes.planners import build_planner, CHILD
+
+    rec = np.load(Path(__file__).parent / 'data' / 'willow_trapped.npz')
+    g = GridMap(data=rec['data'].astype(np.int8), resolution=0.1,
+                origin_x=float(rec['origin'][0]), origin_y=float(rec['origin'][1]))
+    p, kids, ranked = rec['parent'], rec['children'], rec['ranked']
+    ns = SimpleNamespace(**{q.name: q.default for q in CHILD})
+    ns.retreat_tries = 0
+    assert ns.min_separation_last_m == pytest.approx(0.6) and ns.min_separation_m == 1.0
+    pl = build_planner(ns, child=True)
+    state, reason, sub, tgt, rank, steps, paths, _ = pl.plan_team(pl.analyze(g), p, kids,
+                                                                  ranked)
+    assert state == 'planned' and rank >= 0, reason
+    sep = min(np.hypot(*(st.children_xy[a] - st.children_xy[b]))
+              for st in steps for a in range(3) for b in range(a + 1, 3))
+    assert 0.6 - 1e-6 <= sep < 1.0, sep

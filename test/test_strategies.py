@@ -143,7 +143,7 @@ def test_short_error_aware_campaign_runs():
         pytest.skip('../shared/maps is absent')
     from cps_planner.fast_campaign import run_campaign
 
-    res = run_campaign(yard[0], seed=1, max_scans=2, child_strategy='error_aware',
+    res = run_campaign(yard[0], seed=1, children=2, max_scans=2, child_strategy='error_aware',
                        progress=None)
     assert res.scans == 2 and res.child_strategy == 'error_aware'
     assert len(res.resection_angles_deg) >= 1

@@ -38,6 +38,8 @@ class PlannerParams:
     narrow_max_sigma_m: float = 0.05  # ... only while the parent's position sigma is this
     close_min_range_m: float = 0.0   # the last resort's least child-station distance (m;
     #                                  0 or >= visibility.min_range_m: none), see _subgoal_planners
+    min_separation_last_m: float = 0.0  # the last tier's least child-child distance (m;
+    #                                  0 or >= child.min_separation_m: none)
     retreat_tries: int = 0           # retreat stations tried when nothing is reachable (0: off)
     retreat_radius_m: float = 1.0    # a retreat moves at least this far; once per place
 
@@ -56,6 +58,10 @@ class PlannerParams:
         if not isinstance(self.retreat_tries, int) or isinstance(self.retreat_tries, bool) \
                 or self.retreat_tries < 0:
             raise PlanningError('retreat_tries', self.retreat_tries, 'must be an int >= 0')
+        r = self.min_separation_last_m
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
+                or r < 0:
+            raise PlanningError('min_separation_last_m', r, 'must be a finite number >= 0 m')
         r = self.retreat_radius_m
         if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
                 or r < 0:
@@ -201,6 +207,20 @@ class CpsPlanner:
                 if key not in self._relaxed:
                     self._relaxed[key] = SubgoalPlanner(self.params.subgoal, ch, v, self.seed)
                 yield self._relaxed[key]
+        # the very last: the children closer to each other (`min_separation_last_m`), with
+        # everything above relaxed too - three children in a room whose door leaves an AND
+        # region too small for them a metre apart (willow_office, 3 children, seed 2)
+        sep = self.params.min_separation_last_m
+        if 0.0 < sep < child.min_separation_m - 1e-9:
+            key = ('separation', 0)
+            if key not in self._relaxed:
+                v = replace(vis, sight_margin_cells=0)
+                if 0.0 < close < vis.min_range_m - 1e-9:
+                    v = replace(v, min_range_m=float(close))
+                self._relaxed[key] = SubgoalPlanner(
+                    self.params.subgoal, replace(child, min_separation_m=float(sep)), v,
+                    self.seed)
+            yield self._relaxed[key]
 
     def plan_parent(self, grid: GridMap, parent_xy, scanned_xy=None, parent_cov=None
                     ) -> tuple[ParentPlan, np.ndarray]:

@@ -32,14 +32,14 @@ from cps_msgs_py import qos
 from cps_msgs_py.node_utils import declare, not_ready, Param, run
 from cps_msgs_py.pose import path_from_msg, path_to_msg, pose_from_msg, pose_stamped, \
     PoseError, stamp_to_ns
-from cps_msgs_py.topics import MAP_FRAME, SERVICES, topic
+from cps_msgs_py.topics import default_children, MAP_FRAME, SERVICES, topic
 from cps_planner.core.cps_cycle import (cycle_actions, Drive, Measure, PlanStep,
                                          plan_outcome, recovery_actions, retrace, Scan)
 
 PARAMS = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
     Param('parent_name', 'parent', 'name of the parent robot'),
-    Param('child_names', ['child1', 'child2'], 'names of the child robots'),
+    Param('child_names', default_children(), 'names of the child robots'),
     Param('max_scans', 0, 'stop after this many scans (0: until the planner is done)',
           (0, 10000)),
     Param('max_retries', 4, 'replans in a row after failures before giving up', (0, 100)),

@@ -25,13 +25,14 @@ from cps_msgs_py import qos
 from cps_msgs_py.measurements import measurements_from_msg, MeasurementError
 from cps_msgs_py.node_utils import declare, Param, run
 from cps_msgs_py.pose import pose_stamped, pose_to_msg, stamp_to_ns
-from cps_msgs_py.topics import MAP_FRAME, robot_frame, topic, TOTAL_STATION_FRAME_SUFFIX
+from cps_msgs_py.topics import (default_children, MAP_FRAME, robot_frame, topic,
+                                TOTAL_STATION_FRAME_SUFFIX)
 from cps_planner.core.localizer import LocalizationError, Localizer
 
 PARAMS = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
     Param('parent_name', 'parent', 'name of the parent robot'),
-    Param('child_names', ['child1', 'child2'], 'names of the child robots; target = index'),
+    Param('child_names', default_children(), 'names of the child robots; target = index'),
     Param('total_station_frame_suffix', TOTAL_STATION_FRAME_SUFFIX,
           'measurements must come in <parent>/<suffix>'),
     Param('initial_x', 0.0, 'known first parent pose: x in m'),

@@ -39,14 +39,15 @@ from cps_msgs_py.cloud import CloudError, create_cloud, xyz
 from cps_msgs_py.grid import to_msg
 from cps_msgs_py.node_utils import declare, Param, run
 from cps_msgs_py.pose import ns_to_stamp, path_from_msg, pose_from_msg, PoseError, stamp_to_ns
-from cps_msgs_py.topics import LASER_FRAME_SUFFIX, MAP_FRAME, robot_frame, SERVICES, topic
+from cps_msgs_py.topics import (default_children, LASER_FRAME_SUFFIX, MAP_FRAME, robot_frame,
+                                SERVICES, topic)
 from cps_planner.core.mapper import Mapper, MapperError, MapperParams
 from cps_sim.map_io import write_map_server
 
 PARAMS = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
     Param('parent_name', 'parent', 'name of the parent robot'),
-    Param('child_names', ['child1', 'child2'], 'names of the child robots'),
+    Param('child_names', default_children(), 'names of the child robots'),
     Param('laser_frame_suffix', LASER_FRAME_SUFFIX, 'scans must come in <parent>/<suffix>'),
     Param('laser_height_m', 1.0, 'scanner origin above the parent base, m', (0.0, 10.0)),
     Param('origin_x', 0.0, 'grid corner x, m'),
@@ -65,13 +66,13 @@ PARAMS = [
           (0.1, 1000.0)),
     Param('traversed_radius_m', 0.4, 'cells this close to a path a robot drove to its end '
           'stay free, unless occupied when it drove (0: off), m', (0.0, 10.0)),
-    Param('hit_depth_m', 0.0, 'an in-band return marks the cell this far behind it along '
+    Param('hit_depth_m', 0.02, 'an in-band return marks the cell this far behind it along '
           'its ray (a wall face on a cell boundary marks the wall cell), m', (0.0, 1.0)),
-    Param('see_through_frees', False, "a scan's in-band returns in a cell whose centre the "
+    Param('see_through_frees', True, "a scan's in-band returns in a cell whose centre the "
           'same scan saw through are dropped (grazing rays pushed past a convex corner, range '
-          'noise); for near-exact localization: a scan placed cm off loses its wall there; '
-          'off: occupied wins within a scan'),
-    Param('see_through_next', False, 'with see_through_frees, a return in a cell the '
+          'noise; a scan placed cm off keeps its wall with see_through_next); off: occupied '
+          'wins within a scan'),
+    Param('see_through_next', True, 'with see_through_frees, a return in a cell the '
           'scan saw through marks the next cell along its ray (half a cell, then a cell on) '
           'that it did not see through, instead of being dropped: a scan placed a few cm in '
           "front of a wall marks the wall's cell, and the wall keeps no gap"),

@@ -29,7 +29,7 @@ from cps_msgs_py.grid import from_msg, GridError
 from cps_msgs_py.node_utils import declare, Param
 from cps_msgs_py.pose import (ns_to_stamp, path_from_msg, path_to_msg, pose_from_msg,
                               pose_stamped, PoseError, stamp_to_ns)
-from cps_msgs_py.topics import MAP_FRAME, SERVICES, topic
+from cps_msgs_py.topics import default_children, MAP_FRAME, SERVICES, topic
 from cps_planner.core.child import ChildParams
 from cps_planner.core.frontier import FrontierParams
 from cps_planner.core.gain import GainParams
@@ -55,7 +55,7 @@ PARENT_RULE = {'paper': 'eq1', 'max_gain': 'eq1', 'min_travel': 'eq1',
 SHARED = [
     Param('map_frame', MAP_FRAME, 'world frame id'),
     Param('parent_name', 'parent', 'name of the parent robot'),
-    Param('child_names', ['child1', 'child2'], 'names of the child robots'),
+    Param('child_names', default_children(), 'names of the child robots'),
     Param('seed', 1, 'planning seed (candidate sampling, K-means, child sampling)',
           (0, 2 ** 31 - 1)),
     Param('free_thresh', 25, 'cell value <= this is free', (0, 100)),
@@ -103,6 +103,9 @@ CHILD = SHARED + [
     Param('d_target_m', 3.0, 'Eq. 2 target distance D_t, m', (0.0, 1000.0)),
     Param('theta_target_deg', 90.0, 'Eq. 2 target angle theta_t, degrees', (0.0, 180.0)),
     Param('min_separation_m', 1.0, 'least distance between two children, m', (0.0, 100.0)),
+    Param('min_separation_last_m', 0.6, 'when nothing is reachable otherwise, the very last '
+          'resort lets the children stand this close to each other (not below '
+          'min_separation_m: off), m', (0.0, 100.0)),
     Param('ts_min_range_m', 1.3, 'total station shortest distance, m', (0.0, 100.0)),
     Param('ts_max_range_m', 30.0, 'total station working distance used for planning, m',
           (1.0, 3000.0)),
@@ -177,6 +180,7 @@ def build_planner(p, child: bool) -> CpsPlanner:
                                         unknown_blocks_sight=p.unknown_blocks_sight),
             subgoal=SubgoalParams(max_step_m=p.subgoal_step_m),
             max_target_tries=p.max_target_tries,
+            min_separation_last_m=float(p.min_separation_last_m),
             retreat_tries=int(p.retreat_tries), retreat_radius_m=float(p.retreat_radius_m),
             close_min_range_m=(p.ts_min_range_m + p.ts_range_margin_last_m
                                if p.ts_range_margin_last_m < p.ts_range_margin_m else 0.0))

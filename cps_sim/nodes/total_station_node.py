@@ -16,7 +16,7 @@ from std_srvs.srv import Trigger
 from cps_msgs_py import qos
 from cps_msgs_py.measurements import measurements_to_msg
 from cps_msgs_py.node_utils import clock_unset, declare, Param, run
-from cps_msgs_py.topics import (MAP_FRAME, robot_frame, SERVICES, topic,
+from cps_msgs_py.topics import (default_children, MAP_FRAME, robot_frame, SERVICES, topic,
                                 TOTAL_STATION_FRAME_SUFFIX)
 from cps_sim.nodes.truth import TruthCache
 from cps_sim.total_station import TotalStation
@@ -26,7 +26,7 @@ PARAMS = [
     Param('world_file', '', 'world whose mesh decides line of sight'),
     Param('map_frame', MAP_FRAME, 'world frame id'),
     Param('parent_name', 'parent', 'name of the parent robot'),
-    Param('child_names', ['child1', 'child2'], 'names of the child robots; target = index'),
+    Param('child_names', default_children(), 'names of the child robots; target = index'),
     Param('total_station_frame_suffix', TOTAL_STATION_FRAME_SUFFIX,
           'instrument frame is <parent>/<suffix>'),
     Param('instrument_height_m', 1.2, 'instrument centre above the parent base in m',

@@ -20,7 +20,7 @@ from rosgraph_msgs.msg import Clock
 from cps_msgs_py import qos
 from cps_msgs_py.node_utils import declare, Param, run
 from cps_msgs_py.pose import ns_to_stamp, path_from_msg, pose_stamped, PoseError
-from cps_msgs_py.topics import MAP_FRAME, topic
+from cps_msgs_py.topics import default_children, MAP_FRAME, topic
 from cps_sim.robots import SimClock, Team
 from cps_sim.world import load_world
 
@@ -28,7 +28,7 @@ PARAMS = [
     Param('world_file', '', 'world to simulate: polygon world YAML or map_server YAML'),
     Param('map_frame', MAP_FRAME, 'world frame id'),
     Param('parent_name', 'parent', 'name of the parent robot'),
-    Param('child_names', ['child1', 'child2'], 'names of the child robots (>= 2)'),
+    Param('child_names', default_children(), 'names of the child robots (>= 2)'),
     Param('start_x', float('nan'), 'parent start x in m (NaN: the world file start)'),
     Param('start_y', float('nan'), 'parent start y in m (NaN: the world file start)'),
     Param('start_yaw', 0.0, 'parent start heading in rad', (-math.pi, math.pi)),
