@@ -259,13 +259,16 @@ def test_see_through_frees_drops_returns_pushed_past_a_corner(stair_room, noise_
     # convex corner (a step of the staircase, a post) leaves the solid cell through its
     # other face and marks the free cell beyond it. see_through_frees drops a scan's
     # returns in a cell whose centre the same scan saw through (a cell in the shadow of the
-    # corner it cannot judge, so some stay)
+    # corner it cannot judge, so some stay). With see_through_next ('next') such a return
+    # moves on a cell, lands in free space the scan's other rays saw through too, and is
+    # dropped all the same
     poses = [(4.6, 3.3, LASER_H, 0.0), (8.7, 5.6, LASER_H, 0.0), (3.0, 7.4, LASER_H, 0.0)]
     scans = [scan(stair_room, q[0], q[1], q[3], n_az=1800, n_el=48, noise_m=noise_m, seed=k)
              for k, q in enumerate(poses)]
     grids = {}
-    for see in (False, True):
-        p = params(origin_x=0.03, origin_y=0.03, hit_depth_m=0.02, see_through_frees=see)
+    for see in (False, True, 'next'):
+        p = params(origin_x=0.03, origin_y=0.03, hit_depth_m=0.02, see_through_frees=bool(see),
+                   see_through_next=see == 'next')
         m = Mapper(p)
         for q, sc in zip(poses, scans):
             m.add_scan(sc, q, 0)
@@ -281,6 +284,8 @@ def test_see_through_frees_drops_returns_pushed_past_a_corner(stair_room, noise_
     # every face stays, and nothing inside a solid cell is called free
     assert seen[True] == seen[False] > 300, seen
     assert not (grids[True][solid] == 0).any()
+    assert false['next'] <= false[True] + 2, false
+    assert seen['next'] >= seen[True] and not (grids['next'][solid] == 0).any(), seen
 
 
 def test_see_through_frees_loses_a_wall_seen_from_a_scan_placed_off(room):
@@ -318,31 +323,6 @@ def test_see_through_next_marks_the_wall_behind_a_face_seen_in_front_of_it(room)
         assert (g[rows, 99] == 0).all(), dx
         assert (g[rows, 100] == 100).all(), dx
         assert (g[rows, 101] == -1).all(), dx                 # nothing pushed beyond it
-
-
-def test_see_through_next_still_drops_returns_pushed_past_a_corner(stair_room):
-    # a grazing ray pushed past a convex corner lands in free space the scan's other rays
-    # saw through, a cell on too: it is dropped as with see_through_frees alone
-    poses = [(4.6, 3.3, LASER_H, 0.0), (8.7, 5.6, LASER_H, 0.0), (3.0, 7.4, LASER_H, 0.0)]
-    scans = [scan(stair_room, q[0], q[1], q[3], n_az=1800, n_el=48, noise_m=0.005, seed=k)
-             for k, q in enumerate(poses)]
-    grids = {}
-    for key, kw in {'plain': {}, 'frees': dict(see_through_frees=True),
-                    'next': dict(see_through_frees=True, see_through_next=True)}.items():
-        p = params(origin_x=0.03, origin_y=0.03, hit_depth_m=0.02, **kw)
-        m = Mapper(p)
-        for q, sc in zip(poses, scans):
-            m.add_scan(sc, q, 0)
-        grids[key] = m.grid().data
-    solid = _solid_cells(p, _room_boxes()[1:] + STAIR + POSTS)
-    eight = np.ones((3, 3), bool)
-    near = ~solid & ndimage.binary_dilation(solid, eight)
-    faces = solid & ndimage.binary_dilation(~solid, eight)
-    false = {k: int((g[near] == 100).sum()) for k, g in grids.items()}
-    seen = {k: int((g[faces] == 100).sum()) for k, g in grids.items()}
-    assert false['next'] <= false['frees'] + 2 < false['plain'], false
-    assert seen['next'] >= seen['frees'] > 300, seen
-    assert not (grids['next'][solid] == 0).any()
 
 
 def test_points_outside_grid_dropped_and_counted(room_scan):

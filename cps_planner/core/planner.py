@@ -48,28 +48,18 @@ class PlannerParams:
             raise PlanningError('parent_rule', self.parent_rule, f'must be one of {PARENT_RULES}')
         if not isinstance(self.max_target_tries, int) or self.max_target_tries < 1:
             raise PlanningError('max_target_tries', self.max_target_tries, 'must be an int >= 1')
-        r = self.narrow_radius_m
-        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
-                or r < 0:
-            raise PlanningError('narrow_radius_m', r, 'must be a finite number >= 0 m')
         r = self.narrow_max_sigma_m
         if not isinstance(r, (int, float)) or isinstance(r, bool) or math.isnan(r) or r < 0:
             raise PlanningError('narrow_max_sigma_m', r, 'must be a number >= 0 m (inf: any)')
         if not isinstance(self.retreat_tries, int) or isinstance(self.retreat_tries, bool) \
                 or self.retreat_tries < 0:
             raise PlanningError('retreat_tries', self.retreat_tries, 'must be an int >= 0')
-        r = self.min_separation_last_m
-        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
-                or r < 0:
-            raise PlanningError('min_separation_last_m', r, 'must be a finite number >= 0 m')
-        r = self.retreat_radius_m
-        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
-                or r < 0:
-            raise PlanningError('retreat_radius_m', r, 'must be a finite number >= 0 m')
-        r = self.close_min_range_m
-        if not isinstance(r, (int, float)) or isinstance(r, bool) or not math.isfinite(r) \
-                or r < 0:
-            raise PlanningError('close_min_range_m', r, 'must be a finite number >= 0 m')
+        for name in ('narrow_radius_m', 'min_separation_last_m', 'retreat_radius_m',
+                     'close_min_range_m'):
+            r = getattr(self, name)
+            if not isinstance(r, (int, float)) or isinstance(r, bool) or \
+                    not math.isfinite(r) or r < 0:
+                raise PlanningError(name, r, 'must be a finite number >= 0 m')
 
 
 @dataclass(frozen=True)
