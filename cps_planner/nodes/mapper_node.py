@@ -297,7 +297,8 @@ class MapperNode(Node):
     def publish(self):
         g = self.core.grid(stamp_ns=self.map_stamp_ns)
         # the scan poses first: a planner woken by the map finds them there
-        self.poses_pub.publish(self.scan_poses_msg())
+        poses = self.scan_poses_msg()
+        self.poses_pub.publish(poses)
         self.map_pub.publish(to_msg(g))
         if self.p.model_max_points > 0 and self.core.n_voxels:
             pts = self.core.model_points(max_points=self.p.model_max_points)
@@ -314,6 +315,11 @@ class MapperNode(Node):
                 'out_dir': self.p.out_dir}
         msg.values = [KeyValue(key=k, value=str(v)) for k, v in vals.items()]
         self.status_pub.publish(msg)
+        # and once more after the burst of the map and the model cloud: over loopback the
+        # first one was at times lost in it and repaired only at the writer's next heartbeat
+        # (the parent planner waited 0.3-2 s for it after 9 of the 26 scans of the default
+        # world, 15 s of its 62 s)
+        self.poses_pub.publish(poses)
 
     def scan_poses_msg(self) -> PoseArray:
         msg = PoseArray()

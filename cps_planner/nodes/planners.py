@@ -285,11 +285,14 @@ class ParentPlannerNode(_MapInput, Node):
             self.get_logger().error(f'scan poses rejected: poses[{k}].position '
                                     f'{xy[k].tolist()} must be finite')
             return
-        self.scanned_xy = xy.reshape(-1, 2)
         stamp = stamp_to_ns(msg.header.stamp)
+        again = stamp and stamp == self.scan_poses_stamp_ns and \
+            np.array_equal(xy.reshape(-1, 2), self.scanned_xy)   # the mapper sends each twice
+        self.scanned_xy = xy.reshape(-1, 2)
         self.scan_poses_stamp_ns = stamp or None    # stamp 0: not tied to a map, never waited
-        self.get_logger().info(f'scan poses: {len(self.scanned_xy)} station(s) scanned, not '
-                               f'chosen again within {self.p.rescan_radius_m} m')
+        if not again:
+            self.get_logger().info(f'scan poses: {len(self.scanned_xy)} station(s) scanned, '
+                                   f'not chosen again within {self.p.rescan_radius_m} m')
         if self.waiting_poses and not self.poses_behind():
             self.waiting_poses = False
             if self.grid is not None and self.p.parent_name in self.poses:
