@@ -99,7 +99,7 @@ parent_planner_node:
     occupied_thresh: 65  # cell value >= this is occupied [0, 100]
     robot_radius_m: 0.3  # clearance every robot needs, m [0.0, 5.0]
     narrow_radius_m: 0.25  # when nothing is left to plan with robot_radius_m, plan with this clearance for every robot (doors the map draws a cell narrower on each side; 0: off), m [0.0, 5.0]
-    narrow_max_sigma_m: 0.05  # narrow_radius_m only while the parent's position sigma is at most this (the margin the narrow clearance leaves), m [0.0, 100.0]
+    narrow_max_sigma_m: 0.1  # narrow_radius_m only while the parent's position sigma is at most this (with three children the errors stay within it), m [0.0, 100.0]
     parent_strategy: 'paper'  # paper | max_gain | min_travel | nearest_frontier
     alpha: 0.01  # Eq. 1 weight of 1/L (L in m) [0.0, 1000000.0]
     beta: 0.001  # Eq. 1 weight of S (S in cells) [0.0, 1000000.0]
@@ -121,7 +121,7 @@ child_planner_node:
     occupied_thresh: 65  # cell value >= this is occupied [0, 100]
     robot_radius_m: 0.3  # clearance every robot needs, m [0.0, 5.0]
     narrow_radius_m: 0.25  # when nothing is left to plan with robot_radius_m, plan with this clearance for every robot (doors the map draws a cell narrower on each side; 0: off), m [0.0, 5.0]
-    narrow_max_sigma_m: 0.05  # narrow_radius_m only while the parent's position sigma is at most this (the margin the narrow clearance leaves), m [0.0, 100.0]
+    narrow_max_sigma_m: 0.1  # narrow_radius_m only while the parent's position sigma is at most this (with three children the errors stay within it), m [0.0, 100.0]
     child_strategy: 'error_aware'  # error_aware | eq2 | random | angle_only | distance_only (eq2: the paper's Eq. 2)
     alpha_c: .nan  # Eq. 2 angle weight (NaN: from child_strategy)
     beta_c: .nan  # Eq. 2 distance weight (NaN: from child_strategy)

@@ -127,7 +127,9 @@ class CpsPlanner:
     def narrow_allowed(self, parent_cov) -> bool:
         """The narrow clearance is a last resort only while the parent's position is known
         well: 0.25 m leaves 0.05 m over the simulated 0.2 m footprint (plus the cell a
-        cell-edge wall is drawn thick), and the robots drive on their estimates. parent_cov:
+        cell-edge wall is drawn thick), and the robots drive on their estimates. The core's
+        `narrow_max_sigma_m` is 0.05 m; the planner nodes' is 0.1 m, measured with three
+        children (willow_office seeds 1 and 2: 0.991 and 0.990, no collision). parent_cov:
         (4, 4) x, y, z, yaw or ROS (6, 6); None counts as an exact pose."""
         if self.narrow() is None:
             return False

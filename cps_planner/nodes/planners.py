@@ -64,8 +64,8 @@ SHARED = [
     Param('narrow_radius_m', 0.25, 'when nothing is left to plan with robot_radius_m, '
           'plan with this clearance for every robot (doors the map draws a cell narrower '
           'on each side; 0: off), m', (0.0, 5.0)),
-    Param('narrow_max_sigma_m', 0.05, 'narrow_radius_m only while the parent\'s position sigma is '
-          'at most this (the margin the narrow clearance leaves), m', (0.0, 100.0)),
+    Param('narrow_max_sigma_m', 0.1, 'narrow_radius_m only while the parent\'s position sigma is '
+          'at most this (with three children the errors stay within it), m', (0.0, 100.0)),
 ]
 PARENT = SHARED + [
     Param('parent_strategy', 'paper', 'paper | max_gain | min_travel | nearest_frontier'),
